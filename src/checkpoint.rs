@@ -52,7 +52,7 @@ impl Checkpoint {
         let config_path = dir.join("config.json");
         let root = read_config_json(&config_path)?;
         let cfg_err = |msg: String| Error::Config { path: config_path.clone(), msg };
-        let model = ModelConfig::from_json(&root).map_err(cfg_err)?;
+        let model = ModelConfig::from_json_in(&root, Some(dir))?;
         let recommended = Recommendation::from_json(&root).map_err(cfg_err)?;
         let files = TensorFiles::open(dir, &|name| model.wants(name))?;
         let (num_embodiments, selected) = model.validate(&files)?;

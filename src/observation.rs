@@ -4,6 +4,10 @@
 //! An [`Observation`] holds every family's inputs; a family reads the fields it needs and its
 //! [`crate::models::ModelSpec::check_observation`] says clearly when one is missing or does not fit.
 //! [`Observation::validate`] checks what needs no model: finiteness and mask shapes.
+//!
+//! Two kinds of observation files exist: GR00T's (`vl_embeds`, `state`, `embodiment_id`, …) and the
+//! prefix-KV experts' (SmolVLA, π0, π0.5: `prefix_keys`, `prefix_values`, `prefix_mask`, π0's
+//! `state`, CFG's `_uncond` trio; see [`Prefix`]). A file holds one kind.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -32,6 +36,96 @@ pub struct Observation {
     pub vl_attention_mask: Option<Vec<bool>>,
     /// Optional `image_mask` `[B, S]`: which VL tokens are image tokens (GR00T-N1.6/N1.7).
     pub image_mask: Option<Vec<bool>>,
+    /// SmolVLA / π0 / π0.5: the VLM prefix's per-layer key/value cache (then `vl_tokens` is 0).
+    pub prefix: Option<Prefix>,
+    /// CFG for the prefix-KV experts: the unconditional prompt's prefix (same layers and heads,
+    /// its own length P').
+    pub prefix_uncond: Option<Prefix>,
+}
+
+/// The VLM prefix's per-layer key/value cache, as LeRobot's `sample_actions` holds it after its
+/// prefix pass: `keys`, `values` `[L, B, P, G, d]` row-major (L layers, B items, P tokens, G KV
+/// heads of d dims; keys already rotated by RoPE at the prefix positions, values not), and the
+/// pad mask `[B, P]` (true = a real token). Padded tokens' K/V are never read (the engine zeroes
+/// them on upload), so they may hold anything.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prefix {
+    pub layers: usize,
+    pub batch: usize,
+    pub tokens: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    pub keys: Vec<f32>,
+    pub values: Vec<f32>,
+    pub mask: Vec<bool>,
+}
+
+impl Prefix {
+    /// Checks that the pieces agree: `shape` = [L, B, P, G, d] with no zero, keys and values of
+    /// that many values, a `[B, P]` mask.
+    pub fn new(keys: Vec<f32>, values: Vec<f32>, shape: [usize; 5], mask: Vec<bool>) -> Result<Self> {
+        Self::named(keys, values, shape, mask, "")
+    }
+
+    fn named(
+        keys: Vec<f32>,
+        values: Vec<f32>,
+        shape: [usize; 5],
+        mask: Vec<bool>,
+        suffix: &str,
+    ) -> Result<Self> {
+        let [layers, batch, tokens, kv_heads, head_dim] = shape;
+        let obs = |m: String| Error::Observation(m);
+        if shape.contains(&0) {
+            return Err(obs(format!(
+                "prefix_keys{suffix} shape {shape:?} ([L, B, P, G, d]) has a zero dimension"
+            )));
+        }
+        let need = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        for (name, data) in [("prefix_keys", &keys), ("prefix_values", &values)] {
+            if need != Some(data.len()) {
+                let need = need.map(|n| n.to_string()).unwrap_or_else(|| "more than can be addressed".into());
+                return Err(obs(format!(
+                    "{name}{suffix} holds {} values, shape [L, B, P, G, d] = {shape:?} needs {need}",
+                    data.len()
+                )));
+            }
+        }
+        if Some(mask.len()) != batch.checked_mul(tokens) {
+            return Err(obs(format!(
+                "prefix_mask{suffix} holds {} values, expected [B, P] = [{batch}, {tokens}]",
+                mask.len()
+            )));
+        }
+        Ok(Prefix { layers, batch, tokens, kv_heads, head_dim, keys, values, mask })
+    }
+
+    /// `[L, B, P, G, d]`.
+    pub fn shape(&self) -> [usize; 5] {
+        [self.layers, self.batch, self.tokens, self.kv_heads, self.head_dim]
+    }
+
+    /// Valid (unmasked) tokens of item `b`: where the expert's RoPE positions continue.
+    pub fn n_valid(&self, b: usize) -> usize {
+        self.mask[b * self.tokens..(b + 1) * self.tokens].iter().filter(|&&m| m).count()
+    }
+
+    /// The first non-finite value in a valid token's key or value: (tensor, flat index, value).
+    fn first_non_finite(&self) -> Option<(&'static str, usize, f32)> {
+        let row = self.kv_heads * self.head_dim;
+        for (name, data) in [("prefix_keys", &self.keys), ("prefix_values", &self.values)] {
+            for (r, chunk) in data.chunks(row).enumerate() {
+                let (b, p) = ((r / self.tokens) % self.batch, r % self.tokens);
+                if !self.mask[b * self.tokens + p] {
+                    continue;
+                }
+                if let Some(i) = chunk.iter().position(|x| !x.is_finite()) {
+                    return Some((name, r * row + i, chunk[i]));
+                }
+            }
+        }
+        None
+    }
 }
 
 impl Observation {
@@ -81,7 +175,79 @@ impl Observation {
             vl_uncond: None,
             vl_attention_mask: None,
             image_mask: None,
+            prefix: None,
+            prefix_uncond: None,
         })
+    }
+
+    /// An observation for the prefix-KV experts (SmolVLA, π0, π0.5): the VLM prefix's K/V cache
+    /// `[L, B, P, G, d]` and its `[B, P]` pad mask. Add π0's state with [`Observation::with_state`]
+    /// and CFG's unconditional prefix with [`Observation::with_prefix_uncond`].
+    pub fn from_prefix(keys: Vec<f32>, values: Vec<f32>, shape: [usize; 5], mask: Vec<bool>) -> Result<Self> {
+        let prefix = Prefix::new(keys, values, shape, mask)?;
+        let batch = prefix.batch;
+        Ok(Observation {
+            batch,
+            vl_tokens: 0,
+            vl_width: 0,
+            vl_embeds: Vec::new(),
+            state_dim: 0,
+            state: Vec::new(),
+            embodiment_id: vec![0; batch],
+            vl_uncond: None,
+            vl_attention_mask: None,
+            image_mask: None,
+            prefix: Some(prefix),
+            prefix_uncond: None,
+        })
+    }
+
+    /// Sets the robot state `[B, state_dim]` (π0 puts it in the expert's suffix; zero-padded to
+    /// the model's `max_state_dim` at sampling).
+    pub fn with_state(mut self, state: Vec<f32>, state_dim: usize) -> Result<Self> {
+        if self.batch.checked_mul(state_dim) != Some(state.len()) || state_dim == 0 {
+            return Err(Error::Observation(format!(
+                "state holds {} values, expected [B = {}, state_dim ≥ 1]{}",
+                state.len(),
+                self.batch,
+                if state_dim > 0 { format!(" with state_dim {state_dim}") } else { String::new() }
+            )));
+        }
+        self.state = state;
+        self.state_dim = state_dim;
+        Ok(self)
+    }
+
+    /// Adds CFG's unconditional prefix `[L, B, P', G, d]` and mask `[B, P']` (same L, B, G, d as
+    /// the conditional prefix; P' may differ).
+    pub fn with_prefix_uncond(
+        mut self,
+        keys: Vec<f32>,
+        values: Vec<f32>,
+        shape: [usize; 5],
+        mask: Vec<bool>,
+    ) -> Result<Self> {
+        let u = Prefix::named(keys, values, shape, mask, "_uncond")?;
+        let Some(c) = &self.prefix else {
+            return Err(Error::Observation(
+                "prefix_keys_uncond given without the conditional prefix_keys".into(),
+            ));
+        };
+        let (cs, us) = (c.shape(), u.shape());
+        if cs[0] != us[0] || cs[1] != us[1] || cs[3] != us[3] || cs[4] != us[4] {
+            return Err(Error::Observation(format!(
+                "prefix_keys_uncond shape {us:?} must be [L = {}, B = {}, P', G = {}, d = {}] (as prefix_keys {cs:?})",
+                cs[0], cs[1], cs[3], cs[4]
+            )));
+        }
+        self.prefix_uncond = Some(u);
+        Ok(self)
+    }
+
+    /// Whether the observation carries unconditional conditioning for CFG (GR00T's
+    /// `vl_embeds_uncond` or the experts' unconditional prefix).
+    pub fn has_uncond(&self) -> bool {
+        self.vl_uncond.is_some() || self.prefix_uncond.is_some()
     }
 
     /// Adds a `[B, S]` mask over the VL tokens: `vl_attention_mask` (true = a real token) or
@@ -117,6 +283,13 @@ impl Observation {
                 )));
             }
         }
+        for (suffix, p) in [("", &self.prefix), ("_uncond", &self.prefix_uncond)] {
+            if let Some((name, i, x)) = p.as_ref().and_then(Prefix::first_non_finite) {
+                return Err(Error::Observation(format!(
+                    "{name}{suffix} has a non-finite value {x} at flat index {i} (a valid prefix token)"
+                )));
+            }
+        }
         Ok(())
     }
 
@@ -135,10 +308,17 @@ impl Observation {
         Ok(self)
     }
 
-    /// Reads `vl_embeds` [B, S, D], `state` [B, state_dim] and `embodiment_id` [B] (i64 or i32).
+    /// Reads a GR00T observation (`vl_embeds` [B, S, D], `state` [B, state_dim] and
+    /// `embodiment_id` [B] (i64 or i32), optional masks and `vl_embeds_uncond`) or, when the file
+    /// holds `prefix_keys`, a prefix-KV expert's ([`Observation::from_prefix`]: `prefix_keys`,
+    /// `prefix_values` [L, B, P, G, d], `prefix_mask` [B, P] bool/u8/i32/i64, optional `state`
+    /// [B, state_dim] and `prefix_{keys,values,mask}_uncond`).
     pub fn from_file(path: &Path) -> Result<Self> {
         let bytes = crate::io::read_input(path)?;
         let st = parse(path, &bytes)?;
+        if st.names().contains(&"prefix_keys") {
+            return prefix_from_file(path, &st);
+        }
         let (vl, vs) = float_tensor(path, &st, "vl_embeds", 3)?;
         let (state, ss) = float_tensor(path, &st, "state", 2)?;
         let ids = int_tensor(path, &st, "embodiment_id")?;
@@ -179,6 +359,31 @@ impl Observation {
 
     /// Writes the observation in the format [`Observation::from_file`] reads.
     pub fn save(&self, path: &Path) -> Result<()> {
+        if let Some(p) = &self.prefix {
+            let mut ts = Vec::new();
+            for (suffix, p) in [("", Some(p)), ("_uncond", self.prefix_uncond.as_ref())] {
+                let Some(p) = p else { continue };
+                let names = [
+                    format!("prefix_keys{suffix}"),
+                    format!("prefix_values{suffix}"),
+                    format!("prefix_mask{suffix}"),
+                ];
+                let [k, v, m] = names;
+                ts.push((k, Dtype::F32, p.shape().to_vec(), f32_bytes(&p.keys)));
+                ts.push((v, Dtype::F32, p.shape().to_vec(), f32_bytes(&p.values)));
+                ts.push((m, Dtype::U8, vec![p.batch, p.tokens], p.mask.iter().map(|&b| b as u8).collect()));
+            }
+            if self.state_dim > 0 {
+                ts.push((
+                    "state".into(),
+                    Dtype::F32,
+                    vec![self.batch, self.state_dim],
+                    f32_bytes(&self.state),
+                ));
+            }
+            let ts = ts.iter().map(|(n, d, s, b)| (n.as_str(), *d, s.clone(), b.clone())).collect();
+            return write_tensors(path, ts);
+        }
         let ids: Vec<u8> = self.embodiment_id.iter().flat_map(|x| x.to_le_bytes()).collect();
         let vl = f32_bytes(&self.vl_embeds);
         let st = f32_bytes(&self.state);
@@ -202,6 +407,74 @@ impl Observation {
         }
         write_tensors(path, ts)
     }
+}
+
+/// The prefix-KV experts' observation file (see [`Observation::from_file`]).
+fn prefix_from_file(path: &Path, st: &SafeTensors) -> Result<Observation> {
+    for gr00t in ["vl_embeds", "vl_embeds_uncond", "embodiment_id", "vl_attention_mask", "image_mask"] {
+        if st.names().contains(&gr00t) {
+            return Err(Error::tensor(
+                path,
+                gr00t,
+                "is a GR00T input, but the file holds prefix_keys (SmolVLA / π0 / π0.5): one observation file is for one model family",
+            ));
+        }
+    }
+    let set = |suffix: &str| -> Result<(Vec<f32>, Vec<f32>, [usize; 5], Vec<bool>)> {
+        let (kn, vn, mn) = (
+            format!("prefix_keys{suffix}"),
+            format!("prefix_values{suffix}"),
+            format!("prefix_mask{suffix}"),
+        );
+        let (k, ks) = float_tensor(path, st, &kn, 5)?;
+        let (v, vs) = float_tensor(path, st, &vn, 5)?;
+        if vs != ks {
+            return Err(Error::tensor(
+                path,
+                &vn,
+                format!("shape {vs:?} differs from {kn}'s {ks:?} (both [L, B, P, G, d])"),
+            ));
+        }
+        let m = mask_tensor(path, st, &mn, [ks[1], ks[2]], &format!("B, P of {kn}"))?;
+        Ok((k, v, [ks[0], ks[1], ks[2], ks[3], ks[4]], m))
+    };
+    let (k, v, shape, m) = set("")?;
+    let mut obs = Observation::from_prefix(k, v, shape, m)?;
+    if st.names().contains(&"state") {
+        let (state, ss) = float_tensor(path, st, "state", 2)?;
+        if ss[0] != shape[1] {
+            return Err(Error::tensor(
+                path,
+                "state",
+                format!("batch {} differs from prefix_keys' batch {}", ss[0], shape[1]),
+            ));
+        }
+        obs = obs.with_state(state, ss[1])?;
+    }
+    let uncond = ["prefix_keys_uncond", "prefix_values_uncond", "prefix_mask_uncond"];
+    let present: Vec<&str> = uncond.iter().copied().filter(|n| st.names().contains(n)).collect();
+    if !present.is_empty() {
+        if let Some(missing) = uncond.iter().find(|n| !present.contains(n)) {
+            return Err(Error::tensor(
+                path,
+                missing,
+                format!(
+                    "missing: the file has {} (CFG's unconditional prefix needs all three)",
+                    present.join(", ")
+                ),
+            ));
+        }
+        let (k, v, shape_u, m) = set("_uncond")?;
+        if shape_u[1] != shape[1] {
+            return Err(Error::tensor(
+                path,
+                "prefix_keys_uncond",
+                format!("batch {} differs from prefix_keys' batch {}", shape_u[1], shape[1]),
+            ));
+        }
+        obs = obs.with_prefix_uncond(k, v, shape_u, m)?;
+    }
+    Ok(obs)
 }
 
 /// Reads `noise` f32 [B, T, A].
@@ -288,12 +561,26 @@ fn int_tensor(path: &Path, st: &SafeTensors, name: &str) -> Result<Vec<i64>> {
 
 /// A `[B, S]` mask of bool, u8 or i64 (non-zero = true).
 fn bool_tensor(path: &Path, st: &SafeTensors, name: &str, shape: [usize; 2]) -> Result<Vec<bool>> {
-    let v = st.tensor(name).map_err(|_| Error::tensor(path, name, "missing"))?;
+    mask_tensor(path, st, name, shape, "B, S of vl_embeds")
+}
+
+/// A 2-D mask of bool, u8, i32 or i64 (non-zero = true) of `shape`, described as `what`.
+fn mask_tensor(
+    path: &Path,
+    st: &SafeTensors,
+    name: &str,
+    shape: [usize; 2],
+    what: &str,
+) -> Result<Vec<bool>> {
+    let v = st.tensor(name).map_err(|_| {
+        let names: Vec<String> = st.names().into_iter().map(crate::error::escape).collect();
+        Error::tensor(path, name, format!("missing (file has: {})", names.join(", ")))
+    })?;
     if v.shape() != shape {
         return Err(Error::tensor(
             path,
             name,
-            format!("expected shape {shape:?} (B, S of vl_embeds), found {:?}", v.shape()),
+            format!("expected shape {shape:?} ({what}), found {:?}", v.shape()),
         ));
     }
     let b = v.data();

@@ -194,10 +194,8 @@ pub fn check_request(
     if steps > MAX_STEPS {
         return Err(Error::InvalidArgument(format!("steps must be at most {MAX_STEPS}, found {steps}")));
     }
-    if g.kind == GuidanceKind::Cfg && obs.vl_uncond.is_none() {
-        return Err(Error::Observation(
-            "`cfg` needs unconditional VL tokens: the observation has no vl_embeds_uncond [B, S', D]".into(),
-        ));
+    if g.kind == GuidanceKind::Cfg {
+        spec.check_uncond(obs)?;
     }
     let draws = if g.kind == GuidanceKind::Ensemble { g.n } else { 1 };
     let batch = draws * obs.batch;

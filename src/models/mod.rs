@@ -14,7 +14,10 @@
 //! Adding a family means adding a folder with a config parser, its tensor list and an
 //! [`ActionModel`] implementation, and one arm in [`ModelConfig`] and [`build`].
 
+pub mod expert;
 pub mod gr00t;
+pub mod pi0;
+pub mod smolvla;
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -24,7 +27,10 @@ use crate::error::{Error, Result};
 use crate::observation::Observation;
 use crate::weights::{HostTensor, TensorFiles};
 
+pub use expert::{ExpertArch, ExpertKind};
 pub use gr00t::HeadConfig;
+pub use pi0::Pi0Config;
+pub use smolvla::SmolVlaConfig;
 
 /// The role of one stream in a velocity evaluation. Streams are evaluated side by side in one batch;
 /// they compute the same thing until the first block where their roles differ.
@@ -116,6 +122,9 @@ impl ModelSpec {
     pub fn new(config: ModelConfig, num_embodiments: usize, recommended: Option<&Recommendation>) -> Self {
         let info = match &config {
             ModelConfig::Gr00t(c) => gr00t::model_info(c, num_embodiments, recommended),
+            ModelConfig::SmolVla(SmolVlaConfig { arch, .. }) | ModelConfig::Pi0(Pi0Config { arch, .. }) => {
+                expert::model_info(arch, recommended)
+            }
         };
         ModelSpec { config, info }
     }
@@ -125,6 +134,26 @@ impl ModelSpec {
     pub fn check_observation(&self, obs: &Observation) -> Result<()> {
         match &self.config {
             ModelConfig::Gr00t(c) => gr00t::check_observation(c, &self.info, obs),
+            ModelConfig::SmolVla(SmolVlaConfig { arch, .. }) | ModelConfig::Pi0(Pi0Config { arch, .. }) => {
+                expert::check_observation(arch, obs)
+            }
+        }
+    }
+
+    /// CFG's unconditional conditioning: checks that the observation carries the one this family
+    /// reads (GR00T `vl_embeds_uncond`, the experts' `prefix_*_uncond`).
+    pub fn check_uncond(&self, obs: &Observation) -> Result<()> {
+        match &self.config {
+            ModelConfig::Gr00t(_) if obs.vl_uncond.is_none() => Err(Error::Observation(
+                "`cfg` needs unconditional VL tokens: the observation has no vl_embeds_uncond [B, S', D]".into(),
+            )),
+            ModelConfig::SmolVla(_) | ModelConfig::Pi0(_) if obs.prefix_uncond.is_none() => {
+                Err(Error::Observation(format!(
+                    "`cfg` needs the unconditional prompt's prefix: the observation has no prefix_keys_uncond / prefix_values_uncond [L, B, P', G, d] and prefix_mask_uncond [B, P'] ({} expert)",
+                    self.info.variant
+                )))
+            }
+            _ => Ok(()),
         }
     }
 }
@@ -175,18 +204,45 @@ pub trait ActionModel<B: Backend> {
 #[derive(Debug, Clone, PartialEq)]
 pub enum ModelConfig {
     Gr00t(HeadConfig),
+    /// LeRobot's SmolVLA (`type: smolvla`).
+    SmolVla(SmolVlaConfig),
+    /// LeRobot's π0 and π0.5 (`type: pi0` / `pi05`; `arch.kind` says which).
+    Pi0(Pi0Config),
 }
 
 impl ModelConfig {
     /// Recognises the family from a `config.json` root. Errors are messages naming the key.
+    /// (SmolVLA's and π0's side files are not read: see [`ModelConfig::from_json_in`].)
     pub fn from_json(root: &serde_json::Value) -> std::result::Result<Self, String> {
-        gr00t::config::HeadConfig::from_json(root).map(ModelConfig::Gr00t)
+        match Self::from_json_in(root, None) {
+            Ok(c) => Ok(c),
+            Err(Error::Config { msg, .. }) => Err(msg),
+            Err(e) => Err(e.to_string()),
+        }
+    }
+
+    /// Recognises the family from a `config.json` root in checkpoint folder `dir`, whose side files
+    /// (SmolVLA's `vlm_config.json`, π0's `gemma_variants.json`) complete it. LeRobot's
+    /// saved policies say their family in `type`; GR00T checkpoints have an `action_head_cfg`.
+    pub fn from_json_in(root: &serde_json::Value, dir: Option<&Path>) -> Result<Self> {
+        let cfg_path = || dir.map(|d| d.join("config.json")).unwrap_or_else(|| "config.json".into());
+        match root.get("type").and_then(|t| t.as_str()) {
+            Some("smolvla") => return SmolVlaConfig::from_json(root, dir).map(ModelConfig::SmolVla),
+            Some("pi0") => return Pi0Config::from_json(root, dir, ExpertKind::Pi0).map(ModelConfig::Pi0),
+            Some("pi05") => return Pi0Config::from_json(root, dir, ExpertKind::Pi05).map(ModelConfig::Pi0),
+            _ => {}
+        }
+        gr00t::config::HeadConfig::from_json(root)
+            .map(ModelConfig::Gr00t)
+            .map_err(|msg| Error::Config { path: cfg_path(), msg })
     }
 
     /// Whether a tensor (full name) belongs to the part of the checkpoint this engine runs.
     pub fn wants(&self, full_name: &str) -> bool {
         match self {
             ModelConfig::Gr00t(_) => full_name.starts_with(gr00t::TENSOR_PREFIX),
+            ModelConfig::SmolVla(_) => smolvla::NAMING.wants(full_name),
+            ModelConfig::Pi0(c) => pi0::naming(c.arch.kind).wants(full_name),
         }
     }
 
@@ -195,12 +251,24 @@ impl ModelConfig {
     pub(crate) fn validate(&self, files: &TensorFiles) -> Result<(usize, Vec<(String, String)>)> {
         match self {
             ModelConfig::Gr00t(c) => gr00t::weights::validate(c, files),
+            ModelConfig::SmolVla(c) => Ok((1, expert::validate(&c.arch, &smolvla::NAMING, files)?)),
+            ModelConfig::Pi0(c) => Ok((1, expert::validate(&c.arch, pi0::naming(c.arch.kind), files)?)),
         }
     }
 
     pub fn gr00t(&self) -> Option<&HeadConfig> {
         match self {
             ModelConfig::Gr00t(c) => Some(c),
+            _ => None,
+        }
+    }
+
+    /// The prefix-KV expert's architecture (SmolVLA, π0, π0.5).
+    pub fn expert_arch(&self) -> Option<&ExpertArch> {
+        match self {
+            ModelConfig::Gr00t(_) => None,
+            ModelConfig::SmolVla(c) => Some(&c.arch),
+            ModelConfig::Pi0(c) => Some(&c.arch),
         }
     }
 
@@ -208,6 +276,9 @@ impl ModelConfig {
     pub fn variant(&self) -> String {
         match self {
             ModelConfig::Gr00t(c) => c.variant_name().to_string(),
+            ModelConfig::SmolVla(_) | ModelConfig::Pi0(_) => {
+                self.expert_arch().map(|a| a.kind.name().to_string()).unwrap_or_default()
+            }
         }
     }
 }
@@ -275,6 +346,7 @@ impl Recommendation {
 pub fn build<B: Backend + 'static>(be: &mut B, weights: ModelWeights) -> Result<Box<dyn ActionModel<B>>> {
     match weights.config {
         ModelConfig::Gr00t(_) => Ok(Box::new(gr00t::Gr00tModel::new(be, weights)?)),
+        ModelConfig::SmolVla(_) | ModelConfig::Pi0(_) => Ok(Box::new(expert::ExpertModel::new(be, weights)?)),
     }
 }
 

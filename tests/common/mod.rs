@@ -157,3 +157,64 @@ pub fn with_duplicate_entry(header: &str, name: &str) -> String {
     let v: serde_json::Value = serde_json::from_str(header).unwrap();
     format!("{{\"{name}\":{},{}", v[name], &header[1..])
 }
+
+/// The prefix-KV experts' fixtures (`tools/make_vla_fixtures.py`): `tests/fixtures/<family>/`.
+pub fn vla_dir(family: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(family)
+}
+
+fn u8s(st: &SafeTensors, name: &str) -> Vec<bool> {
+    let v = st.tensor(name).unwrap_or_else(|_| panic!("fixture tensor {name}"));
+    assert_eq!(v.dtype(), safetensors::Dtype::U8, "{name}");
+    v.data().iter().map(|&b| b != 0).collect()
+}
+
+/// Every golden case of a VLA family (SmolVLA, π0, π0.5), f32 and bf16 checkpoints.
+pub fn vla_cases(family: &str) -> Vec<Case> {
+    let dir = vla_dir(family);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
+    let bytes = std::fs::read(dir.join("cases.safetensors")).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let has = |n: &str| st.names().contains(&n);
+    meta.as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            let name = c["name"].as_str().unwrap().to_string();
+            let kind: GuidanceKind = c["guidance"].as_str().unwrap().parse().unwrap();
+            let blocks: Vec<usize> =
+                c["blocks"].as_array().unwrap().iter().map(|b| b.as_u64().unwrap() as usize).collect();
+            let mut guidance =
+                Guidance { scale: c["scale"].as_f64().unwrap() as f32, blocks, ..Guidance::new(kind) };
+            guidance.n = c["n"].as_u64().unwrap_or(1) as usize;
+            let set = |suffix: &str| {
+                let (k, ks) = f32s(&st, &format!("{name}.prefix_keys{suffix}"));
+                let (v, _) = f32s(&st, &format!("{name}.prefix_values{suffix}"));
+                let m = u8s(&st, &format!("{name}.prefix_mask{suffix}"));
+                (k, v, [ks[0], ks[1], ks[2], ks[3], ks[4]], m)
+            };
+            let (k, v, shape, m) = set("");
+            let mut obs = Observation::from_prefix(k, v, shape, m).unwrap();
+            if has(&format!("{name}.state")) {
+                let (s, ss) = f32s(&st, &format!("{name}.state"));
+                obs = obs.with_state(s, ss[1]).unwrap();
+            }
+            if has(&format!("{name}.prefix_keys_uncond")) {
+                let (k, v, shape, m) = set("_uncond");
+                obs = obs.with_prefix_uncond(k, v, shape, m).unwrap();
+            }
+            Case {
+                model: c["model"].as_str().unwrap().to_string(),
+                guidance,
+                steps: c["steps"].as_u64().unwrap() as usize,
+                obs,
+                noise: f32s(&st, &format!("{name}.noise")).0,
+                expected: f32s(&st, &format!("{name}.actions")).0,
+                wng_noise: None,
+                prior: None,
+                name,
+            }
+        })
+        .collect()
+}

@@ -51,6 +51,13 @@ pub fn model_info(c: &HeadConfig, num_embodiments: usize, recommended: Option<&R
 pub fn check_observation(cfg: &HeadConfig, info: &ModelInfo, obs: &Observation) -> Result<()> {
     let e = info.num_embodiments;
     let err = |m: String| Error::Observation(m);
+    if obs.prefix.is_some() || obs.vl_tokens == 0 {
+        return Err(err(format!(
+            "the observation holds a VLM prefix K/V cache (prefix_keys: SmolVLA / π0 / π0.5 input), but {} checkpoints take vl_embeds [B, S, {}], state and embodiment_id",
+            cfg.variant_name(),
+            cfg.dit.cross_attention_dim
+        )));
+    }
     if obs.vl_width != cfg.dit.cross_attention_dim {
         return Err(err(format!(
             "vl_embeds width is {}, the model's cross-attention expects {}",
