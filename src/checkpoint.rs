@@ -108,6 +108,26 @@ impl Checkpoint {
             .sum()
     }
 
+    /// The tensors of the folder the model does not run, grouped by name prefix (up to the first
+    /// numbered component, at most 5 components): (prefix, tensors, parameters where the headers were
+    /// read, whether some of the group's shapes are unknown because only an index names them).
+    pub fn skipped_groups(&self) -> Vec<(String, usize, u64, bool)> {
+        let mut groups: std::collections::BTreeMap<String, (usize, u64, bool)> = Default::default();
+        for (name, shape) in self.files.skipped() {
+            let parts: Vec<&str> = name.split('.').collect();
+            let cut = parts.iter().position(|p| p.chars().all(|c| c.is_ascii_digit())).unwrap_or(parts.len());
+            let cut = cut.min(5).min(parts.len().saturating_sub(1)).max(1);
+            let key = format!("{}.*", parts[..cut].join("."));
+            let g = groups.entry(key).or_default();
+            g.0 += 1;
+            match shape {
+                Some(s) => g.1 += s.iter().product::<usize>() as u64,
+                None => g.2 = true,
+            }
+        }
+        groups.into_iter().map(|(k, (n, p, u))| (k, n, p, u)).collect()
+    }
+
     /// The safetensors files holding the model's tensors.
     pub fn files(&self) -> impl Iterator<Item = &Path> {
         self.files.files()

@@ -437,36 +437,44 @@ fn describe_guidance(g: &Guidance) -> String {
 fn info(model: &Path) -> Result<()> {
     let ck = Checkpoint::open(model)?;
     let spec = ck.spec();
-    let c = ck.gr00t_config().ok_or_else(|| Error::Unsupported("internal: not a GR00T checkpoint".into()))?;
     println!("checkpoint: {}", ck.dir.display());
     for f in ck.files() {
         println!("  file: {}", f.display());
     }
+    let what = if spec.config.gr00t().is_some() { "action head" } else { "action expert" };
     println!(
-        "action head: {}, {} parameters ({})",
+        "{what}: {}, {} parameters ({})",
         spec.info.variant,
         ck.num_parameters(),
         ck.dtypes().into_iter().collect::<Vec<_>>().join(", ")
     );
-    println!(
-        "  embodiments E = {} (config max_num_embodiments = {})",
-        ck.num_embodiments, c.max_num_embodiments
-    );
-    println!(
-        "  action_dim A = {}, action_horizon T = {}, max_state_dim = {}",
-        c.action_dim, c.action_horizon, c.max_state_dim
-    );
-    println!(
-        "  DiT: {} blocks, {} heads × {} = D {}, hidden H = {}, cross-attention K/V width {}",
-        c.dit.num_layers,
-        c.dit.num_attention_heads,
-        c.dit.attention_head_dim,
-        c.d(),
-        c.hidden_size,
-        c.dit.cross_attention_dim
-    );
-    println!("  self-attention blocks (perturbable by ACG): {:?}", spec.info.self_attention_blocks);
-    println!("  default steps N = {}, time buckets = {}", c.num_inference_timesteps, c.num_timestep_buckets);
+    match &spec.config {
+        ModelConfig::Gr00t(c) => {
+            println!(
+                "  embodiments E = {} (config max_num_embodiments = {})",
+                ck.num_embodiments, c.max_num_embodiments
+            );
+            println!(
+                "  action_dim A = {}, action_horizon T = {}, max_state_dim = {}",
+                c.action_dim, c.action_horizon, c.max_state_dim
+            );
+            println!(
+                "  DiT: {} blocks, {} heads × {} = D {}, hidden H = {}, cross-attention K/V width {}",
+                c.dit.num_layers,
+                c.dit.num_attention_heads,
+                c.dit.attention_head_dim,
+                c.d(),
+                c.hidden_size,
+                c.dit.cross_attention_dim
+            );
+            println!("  self-attention blocks (perturbable by ACG): {:?}", spec.info.self_attention_blocks);
+            println!(
+                "  default steps N = {}, time buckets = {}",
+                c.num_inference_timesteps, c.num_timestep_buckets
+            );
+        }
+        ModelConfig::SmolVla(_) | ModelConfig::Pi0(_) => info_expert(&spec.config, &spec.info),
+    }
     let scale = spec.info.recommended_scale.unwrap_or(DEFAULT_SCALE);
     let from = if spec.info.recommended_scale.is_some() {
         "the checkpoint's recommendation"
@@ -474,12 +482,77 @@ fn info(model: &Path) -> Result<()> {
         "the engine's defaults"
     };
     println!("  ACG defaults: scale {scale}, blocks {:?} ({from})", spec.info.default_acg_blocks);
+    let skipped = ck.skipped_groups();
+    if !skipped.is_empty() {
+        let (n, p): (usize, u64) = skipped.iter().fold((0, 0), |(n, p), g| (n + g.1, p + g.2));
+        let owner = if spec.config.gr00t().is_some() { "backbone" } else { "VLM / prefix side" };
+        println!("skipped (not run by the engine: the {owner}): {n} tensors, {p} parameters");
+        for (prefix, count, params, unknown) in &skipped {
+            let more = if *unknown { " (+ tensors of shards never opened)" } else { "" };
+            println!("  {prefix}: {count} tensors, {params} parameters{more}");
+        }
+    }
     println!("devices: cpu ({} threads)", rayon::current_num_threads());
     match GpuBackend::new(&GpuOptions::default()) {
         Ok(gpu) => println!("         gpu: {}", gpu.adapter_summary()),
         Err(e) => println!("         gpu: unavailable ({})", one_line(&e.to_string())),
     }
     Ok(())
+}
+
+/// `acg info`'s lines for a SmolVLA / π0 / π0.5 expert.
+fn info_expert(config: &ModelConfig, info: &ModelInfo) {
+    let Some(a) = config.expert_arch() else { return };
+    match config {
+        ModelConfig::SmolVla(c) => println!(
+            "  VLM {} (text config from {}): {} layers kept; expert width {} = {} × {}, SwiGLU {}",
+            escape(&c.vlm_model_name),
+            escape(&c.text.source),
+            a.layers,
+            a.width,
+            c.expert_width_multiplier,
+            c.text.hidden_size,
+            a.mlp_dim
+        ),
+        ModelConfig::Pi0(c) => println!(
+            "  PaliGemma {} (prefix side), expert {}: width {}, GeGLU {}; stored dtype {}",
+            c.paligemma.name, c.expert.name, a.width, a.mlp_dim, c.dtype
+        ),
+        ModelConfig::Gr00t(_) => {}
+    }
+    let action_cols = match config {
+        ModelConfig::SmolVla(c) => c.action_feature_dim,
+        ModelConfig::Pi0(c) => c.action_feature_dim,
+        ModelConfig::Gr00t(_) => None,
+    };
+    println!(
+        "  chunk T = {}, max_action_dim A = {}{}{}",
+        a.horizon,
+        a.action_dim,
+        action_cols.map(|n| format!(" (LeRobot keeps the first {n})")).unwrap_or_default(),
+        if a.state_row() {
+            format!(", max_state_dim = {} (state row)", a.max_state_dim)
+        } else {
+            String::new()
+        }
+    );
+    println!(
+        "  {} layers: {} heads, {} KV heads × {} dims; RMSNorm eps {:e}",
+        a.layers, a.heads, a.kv_heads, a.head_dim, a.eps
+    );
+    let cross: Vec<usize> = (0..a.layers).filter(|&l| !a.self_attention[l]).collect();
+    if !cross.is_empty() {
+        println!("  cross-attention layers (prefix K/V through the expert's k/v projections): {cross:?}");
+    }
+    println!("  self-attention layers (perturbable by ACG): {:?}", info.self_attention_blocks);
+    println!(
+        "  OBS: prefix_keys / prefix_values [L = {}, B, P, G = {}, d = {}], prefix_mask [B, P]{}",
+        a.layers,
+        a.kv_heads,
+        a.head_dim,
+        if a.state_row() { format!(", state [B, ≤ {}]", a.max_state_dim) } else { String::new() }
+    );
+    println!("  default steps N = {} (t from 1 to 0, dt = −1/N)", a.default_steps);
 }
 
 /// The head config and embodiment count of a `--synthetic` model.

@@ -132,13 +132,17 @@ pub struct TensorFiles {
     pub dir: PathBuf,
     files: Vec<(PathBuf, memmap2::Mmap)>,
     tensors: BTreeMap<String, TensorInfo>,
+    /// The tensors the model family does not run (a VLM, a backbone): name and shape from the
+    /// headers of the opened files, shape `None` for those only an index names (shards holding no
+    /// wanted tensor are never opened). Listed by `acg info`, never read.
+    skipped: Vec<(String, Option<Vec<usize>>)>,
 }
 
 impl TensorFiles {
     /// Maps the folder's safetensors files and indexes every tensor whose full name `keep` accepts.
     /// Shards of an index that hold no such tensor are never opened (they may even be absent).
     pub fn open(dir: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Self> {
-        let shard_names = shard_files(dir, keep)?;
+        let (shard_names, mut skipped) = shard_files(dir, keep)?;
         let mut files = Vec::new();
         let mut tensors = BTreeMap::new();
         for (fi, name) in shard_names.iter().enumerate() {
@@ -149,6 +153,7 @@ impl TensorFiles {
                 .map_err(|e| Error::checkpoint(&path, describe_st_error(&e)))?;
             for (tname, view) in st.tensors() {
                 if !keep(&tname) {
+                    skipped.push((tname, Some(view.shape().to_vec())));
                     continue;
                 }
                 if let Some(prev) = tensors.get(&tname).map(|t: &TensorInfo| t.file) {
@@ -167,7 +172,13 @@ impl TensorFiles {
             drop(st);
             files.push((path, mmap));
         }
-        Ok(TensorFiles { dir: dir.to_path_buf(), files, tensors })
+        skipped.sort();
+        Ok(TensorFiles { dir: dir.to_path_buf(), files, tensors, skipped })
+    }
+
+    /// Tensors of the folder the model does not run (see the field).
+    pub fn skipped(&self) -> &[(String, Option<Vec<usize>>)] {
+        &self.skipped
     }
 
     pub fn get(&self, name: &str) -> Option<&TensorInfo> {
@@ -237,10 +248,14 @@ impl TensorFiles {
     }
 }
 
+/// Skipped tensors: name and, where a header was read, shape.
+type SkippedNames = Vec<(String, Option<Vec<usize>>)>;
+
 /// The safetensors files of a folder: the index's shards holding a kept tensor, or the single
-/// `model.safetensors`. A name that exists but is no regular file (a folder, a FIFO, a symlink
-/// loop, a device) is reported as what it is.
-fn shard_files(dir: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Vec<String>> {
+/// `model.safetensors`; and the skipped tensors that live only in shards never opened. A name that
+/// exists but is no regular file (a folder, a FIFO, a symlink loop, a device) is reported as what
+/// it is.
+fn shard_files(dir: &Path, keep: &dyn Fn(&str) -> bool) -> Result<(Vec<String>, SkippedNames)> {
     let index = dir.join("model.safetensors.index.json");
     if crate::io::exists(&index) {
         let text = crate::io::read_text(&index, crate::io::MAX_JSON_BYTES)?;
@@ -251,6 +266,7 @@ fn shard_files(dir: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Vec<String>> {
             .and_then(|m| m.as_object())
             .ok_or_else(|| Error::checkpoint(&index, "no `weight_map` object"))?;
         let mut shards = BTreeSet::new();
+        let mut unopened = Vec::new();
         for (raw_tensor, file) in map {
             let tensor = escape(raw_tensor);
             let file = file.as_str().ok_or_else(|| {
@@ -279,12 +295,17 @@ fn shard_files(dir: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Vec<String>> {
                     ));
                 }
                 shards.insert(file.to_string());
+            } else {
+                unopened.push((raw_tensor.clone(), file.to_string()));
             }
         }
         if shards.is_empty() {
             return Err(Error::checkpoint(&index, "weight_map names none of the model's tensors"));
         }
-        Ok(shards.into_iter().collect())
+        // Skipped tensors in opened shards are listed with their shapes when the shard is read.
+        let skipped =
+            unopened.into_iter().filter(|(_, f)| !shards.contains(f)).map(|(n, _)| (n, None)).collect();
+        Ok((shards.into_iter().collect(), skipped))
     } else {
         let single = dir.join("model.safetensors");
         if !crate::io::exists(&single) {
@@ -293,7 +314,7 @@ fn shard_files(dir: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Vec<String>> {
                 "neither model.safetensors nor model.safetensors.index.json found",
             ));
         }
-        Ok(vec!["model.safetensors".to_string()])
+        Ok((vec!["model.safetensors".to_string()], Vec::new()))
     }
 }
 

@@ -249,12 +249,18 @@ fn elementwise_ops_match_cpu() {
 
 /// Every case of a fixture set on the GPU, against the CPU and against the PyTorch values.
 fn golden_on_gpu(all: Vec<common::Case>) {
+    golden_on_gpu_in(all, &model_dir, TOL);
+}
+
+/// [`golden_on_gpu`] with the checkpoint folder of a case's model given by `dir_of`.
+fn golden_on_gpu_in(all: Vec<common::Case>, dir_of: &dyn Fn(&str) -> std::path::PathBuf, tol: f64) {
     let Some(g) = gpu() else { return };
     let mut g = Some(g);
     let mut gpu_policies: HashMap<String, Policy<GpuBackend>> = HashMap::new();
     let mut cpu_policies: HashMap<String, Policy> = HashMap::new();
+    let (mut worst_cpu, mut worst_torch) = (0f64, 0f64);
     for case in all {
-        let dir = model_dir(&case.model);
+        let dir = dir_of(&case.model);
         let gp = gpu_policies.entry(case.model.clone()).or_insert_with(|| {
             let be = g.take().unwrap_or_else(|| gpu().expect("gpu"));
             Policy::new(be, acg::checkpoint::load_checkpoint(&dir).unwrap()).unwrap()
@@ -265,9 +271,30 @@ fn golden_on_gpu(all: Vec<common::Case>) {
         let cpu = cp.sample(&case.obs, &noise, &case.options()).unwrap();
         let (e_cpu, e_torch) = (rel_l2(&got.data, &cpu.data), rel_l2(&got.data, &case.expected));
         println!("{:<40} {:<15} vs cpu {e_cpu:.2e}  vs torch {e_torch:.2e}", case.name, case.guidance.kind);
-        assert!(e_cpu <= TOL, "{}: vs cpu {e_cpu:.3e}", case.name);
-        assert!(e_torch <= TOL, "{}: vs torch {e_torch:.3e}", case.name);
+        assert!(e_cpu <= tol, "{}: vs cpu {e_cpu:.3e}", case.name);
+        assert!(e_torch <= tol, "{}: vs torch {e_torch:.3e}", case.name);
+        worst_cpu = worst_cpu.max(e_cpu);
+        worst_torch = worst_torch.max(e_torch);
     }
+    println!("worst: vs cpu {worst_cpu:.2e}, vs torch {worst_torch:.2e}");
+}
+
+/// The VLA experts' cases on lavapipe: ≤ 1e-3 asked (issue 12), the worst printed.
+const TOL_VLA: f64 = 1e-3;
+
+#[test]
+fn every_smolvla_case_matches_cpu_and_lerobot() {
+    golden_on_gpu_in(common::vla_cases("smolvla"), &|m| common::vla_dir("smolvla").join(m), TOL_VLA);
+}
+
+#[test]
+fn every_pi0_case_matches_cpu_and_lerobot() {
+    golden_on_gpu_in(common::vla_cases("pi0"), &|m| common::vla_dir("pi0").join(m), TOL_VLA);
+}
+
+#[test]
+fn every_pi05_case_matches_cpu_and_lerobot() {
+    golden_on_gpu_in(common::vla_cases("pi05"), &|m| common::vla_dir("pi05").join(m), TOL_VLA);
 }
 
 #[test]
