@@ -175,8 +175,9 @@ impl Norm {
 ///
 /// The softmax runs over the unmasked keys of both parts together; a row with no unmasked key gets
 /// zeros, never NaN (torch would give a uniform average: models reject such inputs first). The CPU
-/// backend reads no masked key; the GPU backend may read masked keys' K/V rows (with weight 0), so
-/// those rows must hold finite values, as any tensor written or computed before does.
+/// backend reads no masked key of the cached part (masked own keys may be read with weight 0); the
+/// GPU backend may read masked keys' K/V rows (with weight 0), so those rows must hold finite
+/// values, as any tensor written or computed before does.
 ///
 /// Identity map (ACG's incoherent streams): rows `i >= identity_row0` of sequences
 /// `j >= identity_from` output their own V, `out[row, h·hd..] = V[row, kvh(h)·hd..]`, with V = `own.v`,

@@ -21,10 +21,11 @@ use acg::guidance::{parse_blocks, DEFAULT_ENSEMBLE, DEFAULT_SCALE, DEFAULT_SIGMA
 use acg::io::{available_memory, check_output, human_bytes};
 use acg::metrics::{atv, jerk_rms};
 use acg::models::ModelConfig;
+use acg::models::{ExpertKind, Pi0Config, SmolVlaConfig};
 use acg::observation::{read_noise, write_f32};
 use acg::sampler::{check_request, MAX_BATCH, MAX_STEPS};
 use acg::sim::TaskSpec;
-use acg::synthetic::{random_observation, random_weights};
+use acg::synthetic::{random_expert_weights, random_observation, random_prefix_observation, random_weights};
 use acg::{
     Error, Guidance, GuidanceKind, HeadConfig, ModelInfo, ModelSpec, ModelWeights, Noise, Observation,
     Result, SampleOptions,
@@ -157,19 +158,22 @@ enum Cmd {
         /// Checkpoint folder (its recommended ACG settings are the defaults).
         #[arg(long, conflicts_with = "synthetic", required_unless_present = "synthetic")]
         model: Option<PathBuf>,
-        /// n1-2b | tiny: random weights of that size, built in memory.
+        /// n1-2b | tiny | smolvla | pi0 | pi05: random weights of that size, built in memory
+        /// (smolvla: SmolVLA-base's expert; pi0, pi05: the gemma_300m expert).
         #[arg(long)]
         synthetic: Option<String>,
         #[command(flatten)]
         dev: DeviceArgs,
         #[command(flatten)]
         g: GuidanceArgs,
-        /// Euler steps per chunk, 1..=10000.
-        #[arg(long, default_value_t = 16, allow_negative_numbers = true)]
-        steps: usize,
-        /// VL tokens per observation, 1..=16384.
-        #[arg(long, default_value_t = 100, allow_negative_numbers = true)]
-        vl_tokens: usize,
+        /// Euler steps per chunk, 1..=10000 [default: the model's, 16 for GR00T-N1, 10 for the
+        /// VLA experts].
+        #[arg(long, allow_negative_numbers = true)]
+        steps: Option<usize>,
+        /// VL tokens (GR00T) or prefix tokens P (SmolVLA, π0, π0.5) per observation, 1..=16384
+        /// [default: 100; smolvla 241, pi0 816, pi05 968 (3 cameras + prompt)].
+        #[arg(long, allow_negative_numbers = true)]
+        vl_tokens: Option<usize>,
         /// Observations per chunk, 1..=4096 (× ensemble draws).
         #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
         batch: usize,
@@ -555,22 +559,37 @@ fn info_expert(config: &ModelConfig, info: &ModelInfo) {
     println!("  default steps N = {} (t from 1 to 0, dt = −1/N)", a.default_steps);
 }
 
-/// The head config and embodiment count of a `--synthetic` model.
-fn synthetic_config(name: &str) -> Result<(HeadConfig, usize)> {
+/// The config and embodiment count of a `--synthetic` model.
+fn synthetic_config(name: &str) -> Result<(ModelConfig, usize)> {
     match name {
-        "n1-2b" => Ok((HeadConfig::n1_2b(), 32)),
-        "tiny" => Ok((HeadConfig::tiny(), 4)),
+        "n1-2b" => Ok((ModelConfig::Gr00t(HeadConfig::n1_2b()), 32)),
+        "tiny" => Ok((ModelConfig::Gr00t(HeadConfig::tiny()), 4)),
+        "smolvla" => Ok((ModelConfig::SmolVla(SmolVlaConfig::base()), 1)),
+        "pi0" => Ok((ModelConfig::Pi0(Pi0Config::base(ExpertKind::Pi0)), 1)),
+        "pi05" => Ok((ModelConfig::Pi0(Pi0Config::base(ExpertKind::Pi05)), 1)),
         other => Err(Error::InvalidArgument(format!(
-            "unknown --synthetic model `{}` (expected n1-2b or tiny)",
+            "unknown --synthetic model `{}` (expected n1-2b, tiny, smolvla, pi0 or pi05)",
             escape(other)
         ))),
     }
 }
 
-/// `acg bench`'s sizes.
+/// `acg bench`'s default tokens per observation: GR00T's VL tokens, or the experts' prefix
+/// length at three 256-token cameras (π0/π0.5; SmolVLA: 64 per camera) and a prompt (48 tokens;
+/// π0.5: 200, its state tokenized in) — docs/models/vla-experts.md.
+fn default_bench_tokens(config: &ModelConfig) -> usize {
+    match config.expert_arch().map(|a| a.kind) {
+        None => 100,
+        Some(ExpertKind::SmolVla) => 241,
+        Some(ExpertKind::Pi0) => 816,
+        Some(ExpertKind::Pi05) => 968,
+    }
+}
+
+/// `acg bench`'s sizes (steps and tokens default to the model's).
 struct BenchSize {
-    steps: usize,
-    vl_tokens: usize,
+    steps: Option<usize>,
+    vl_tokens: Option<usize>,
     batch: usize,
     reps: usize,
 }
@@ -578,8 +597,8 @@ struct BenchSize {
 impl BenchSize {
     fn validate(&self) -> Result<()> {
         for (flag, v, max) in [
-            ("--steps", self.steps, MAX_STEPS),
-            ("--vl-tokens", self.vl_tokens, MAX_BENCH_VL_TOKENS),
+            ("--steps", self.steps.unwrap_or(1), MAX_STEPS),
+            ("--vl-tokens", self.vl_tokens.unwrap_or(1), MAX_BENCH_VL_TOKENS),
             ("--batch", self.batch, MAX_BATCH),
             ("--reps", self.reps, MAX_BENCH_REPS),
         ] {
@@ -609,25 +628,38 @@ fn bench(
         }
         (None, Some(s)) => {
             let (cfg, e) = synthetic_config(s)?;
-            let spec = ModelSpec::new(ModelConfig::Gr00t(cfg.clone()), e, None);
+            let spec = ModelSpec::new(cfg.clone(), e, None);
             (None, spec, Some(cfg))
         }
         (None, None) => {
-            return Err(Error::InvalidArgument("give --model DIR or --synthetic n1-2b|tiny".into()))
+            return Err(Error::InvalidArgument(
+                "give --model DIR or --synthetic n1-2b|tiny|smolvla|pi0|pi05".into(),
+            ))
         }
     };
     let gs = g.build("vanilla,acg,acg-sequential", &spec.info)?;
-    let cfg =
-        spec.config.gr00t().ok_or_else(|| Error::Unsupported("bench builds GR00T observations".into()))?;
+    let steps = size.steps.unwrap_or(spec.info.default_steps);
+    let tokens = size.vl_tokens.unwrap_or(default_bench_tokens(&spec.config));
     let with_uncond = gs.iter().any(|g| g.kind == GuidanceKind::Cfg);
     // The random observation, and synthetic weights, are built in memory: refuse what cannot fit.
-    let vl = (size.batch * size.vl_tokens * cfg.dit.cross_attention_dim) as u64;
-    let mut bytes = 4 * vl * if with_uncond { 2 } else { 1 };
+    let per_set = match (&spec.config, spec.config.expert_arch()) {
+        (ModelConfig::Gr00t(c), _) => (size.batch * tokens * c.dit.cross_attention_dim) as u64,
+        (_, Some(a)) => (2 * a.layers * size.batch * tokens * a.kv_width()) as u64,
+        (_, None) => 0,
+    };
+    let mut bytes = 4 * per_set * if with_uncond { 2 } else { 1 };
     if let Some(c) = &synthetic_cfg {
-        let params: u64 = expected_tensors(c, spec.info.num_embodiments)
-            .iter()
-            .map(|(_, s)| s.iter().product::<usize>() as u64)
-            .sum();
+        let params: u64 = match (c, c.expert_arch()) {
+            (ModelConfig::Gr00t(h), _) => expected_tensors(h, spec.info.num_embodiments)
+                .iter()
+                .map(|(_, s)| s.iter().product::<usize>() as u64)
+                .sum(),
+            (_, Some(a)) => acg::models::expert::expected_tensors(a)
+                .iter()
+                .map(|(_, s)| s.iter().product::<usize>() as u64)
+                .sum(),
+            (_, None) => 0,
+        };
         bytes += 4 * params;
     }
     if let Some(avail) = available_memory() {
@@ -639,21 +671,37 @@ fn bench(
             )));
         }
     }
-    let mut obs = random_observation(cfg, spec.info.num_embodiments, size.batch, size.vl_tokens, 11);
-    if with_uncond {
-        let u = obs.vl_embeds.clone();
-        obs = obs.with_uncond(u, size.vl_tokens)?;
-    }
+    let obs = match (&spec.config, spec.config.expert_arch()) {
+        (ModelConfig::Gr00t(cfg), _) => {
+            let mut obs = random_observation(cfg, spec.info.num_embodiments, size.batch, tokens, 11);
+            if with_uncond {
+                let u = obs.vl_embeds.clone();
+                obs = obs.with_uncond(u, tokens)?;
+            }
+            obs
+        }
+        (_, Some(a)) => {
+            let mut obs = random_prefix_observation(a, size.batch, tokens, 11);
+            if with_uncond {
+                let p = obs.prefix.clone().expect("a prefix observation");
+                let shape = p.shape();
+                obs = obs.with_prefix_uncond(p.keys, p.values, shape, p.mask)?;
+            }
+            obs
+        }
+        (_, None) => return Err(Error::Unsupported("bench: no observation for this model".into())),
+    };
     let opts_for =
-        |g: &Guidance| SampleOptions { steps: Some(size.steps), guidance: g.clone(), ..Default::default() };
+        |g: &Guidance| SampleOptions { steps: Some(steps), guidance: g.clone(), ..Default::default() };
     for g in &gs {
         check_request(&spec, &obs, &Noise::Seed(0), &opts_for(g))?;
     }
     let mut source = || -> Result<ModelWeights> {
         match (&ck, &synthetic_cfg) {
             (Some(ck), _) => ck.load(),
-            (None, Some(c)) => Ok(random_weights(c, spec.info.num_embodiments, 7)),
-            (None, None) => Err(Error::InvalidArgument("give --model DIR or --synthetic n1-2b|tiny".into())),
+            (None, Some(ModelConfig::Gr00t(h))) => Ok(random_weights(h, spec.info.num_embodiments, 7)),
+            (None, Some(c)) => Ok(random_expert_weights(c, 7)),
+            (None, None) => Err(Error::InvalidArgument("give --model DIR or --synthetic".into())),
         }
     };
     let label = model
@@ -661,11 +709,12 @@ fn bench(
         .unwrap_or_else(|| format!("synthetic {}", synthetic.unwrap_or("")));
     let (mut policy, note) = load(&mut source, &dev)?;
     print_note(note);
-    let (steps, batch, vl_tokens) = (size.steps, size.batch, size.vl_tokens);
+    let (batch, vl_tokens) = (size.batch, tokens);
     if !json {
         println!(
-            "model: {label}; device: {}; steps {steps}, batch {batch}, {vl_tokens} VL tokens; 1 warm-up + {} timed chunks",
+            "model: {label}; device: {}; steps {steps}, batch {batch}, {vl_tokens} {} tokens; 1 warm-up + {} timed chunks",
             policy.device_name(),
+            if spec.config.gr00t().is_some() { "VL" } else { "prefix" },
             size.reps
         );
         if let Some(a) = policy.adapter_summary() {

@@ -81,3 +81,52 @@ pub fn random_observation(
     let ids = (0..batch).map(|b| (b % e) as i64).collect();
     Observation::new(vl, [batch, vl_tokens, w], state, cfg.max_state_dim, ids).expect("shapes built to agree")
 }
+
+/// Random weights for a SmolVLA / π0 / π0.5 expert (`config` must be one of them): weights
+/// ~ 1/sqrt(fan_in), the residual branches' outputs and the adaRMS projections halved, biases
+/// small, norm weights around 1 (Llama) or 0 (Gemma's `1 + w`), so activations stay O(1).
+pub fn random_expert_weights(config: &ModelConfig, seed: u64) -> ModelWeights {
+    let arch = config.expert_arch().expect("an expert config");
+    let mut tensors = HashMap::new();
+    for (i, (name, shape)) in crate::models::expert::expected_tensors(arch).into_iter().enumerate() {
+        let n: usize = shape.iter().product();
+        let s = seed.wrapping_add(i as u64 * 0x1000_0001);
+        let norm_weight = name.ends_with("layernorm.weight") || name == "expert.norm.weight";
+        let data = if norm_weight {
+            let base = if arch.norm == crate::models::expert::NormStyle::Weight { 1.0 } else { 0.0 };
+            uniform(s, n, 0.1).into_iter().map(|x| base + x).collect()
+        } else if name.ends_with(".bias") {
+            uniform(s, n, 0.05)
+        } else {
+            let mut std = 1.0 / (shape[1] as f32).sqrt();
+            if name.contains("o_proj") || name.contains("down_proj") || name.contains(".dense.") {
+                std *= 0.5;
+            }
+            uniform(s, n, std)
+        };
+        tensors.insert(name, HostTensor::f32(shape, data));
+    }
+    ModelWeights { config: config.clone(), num_embodiments: 1, tensors, recommended: None }
+}
+
+/// A random prefix observation for an expert: standard normal prefix K/V of `tokens` tokens per
+/// item, every token valid, and (π0) a standard normal state of `max_state_dim`.
+pub fn random_prefix_observation(
+    arch: &crate::models::ExpertArch,
+    batch: usize,
+    tokens: usize,
+    seed: u64,
+) -> Observation {
+    let shape = [arch.layers, batch, tokens, arch.kv_heads, arch.head_dim];
+    let n: usize = shape.iter().product();
+    let keys = gaussian_noise(seed, n);
+    let values = gaussian_noise(seed ^ 0x7777, n);
+    let obs = Observation::from_prefix(keys, values, shape, vec![true; batch * tokens])
+        .expect("shapes built to agree");
+    match arch.state_row() {
+        true => obs
+            .with_state(gaussian_noise(seed ^ 0x5555, batch * arch.max_state_dim), arch.max_state_dim)
+            .expect("shapes built to agree"),
+        false => obs,
+    }
+}

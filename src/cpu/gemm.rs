@@ -40,7 +40,8 @@
 //!
 //! AVX2 + FMA, and CPUs with neither, use the plain dot-product tiling
 //! (8 lanes), which is simpler and good enough there.  Large `m` (above
-//! `SKINNY_M_MAX`) is a compute-bound GEMM and goes to the `gemm` crate.
+//! `SKINNY_M_MAX`, or `SKINNY_M_MAX_AVX512` for the AVX-512 kernel) is a
+//! compute-bound GEMM and goes to the `gemm` crate.
 
 use std::cell::RefCell;
 
@@ -49,6 +50,13 @@ use rayon::prelude::*;
 /// Up to this many rows of `x` the skinny kernels are used; above it the
 /// `gemm` crate's packed GEMM takes over.
 const SKINNY_M_MAX: usize = 64;
+
+/// The same crossover for the AVX-512 kernel, which stays ahead of the `gemm` crate far beyond
+/// the skinny shapes: measured interleaved on the 2-core AVX-512 KVM guest (weights streamed
+/// from memory, medians of 30), it took 0.45–0.72× the crate's time at m = 100 (the VLA experts'
+/// two ACG streams of 50 action rows: k, n = 720×4096, 1024×8192, 2048×1024, 1024×2048) and
+/// 0.6–0.8× at m = 150…800 (SmolVLA's per-chunk cross-attention K/V, M = B·P).
+const SKINNY_M_MAX_AVX512: usize = 1024;
 
 /// Below this many multiply-adds (~40 µs on one AVX-512 core) a call stays on
 /// the calling thread: waking the pool and putting it back to sleep costs tens
@@ -124,7 +132,9 @@ pub fn matmul_xwt(
     ldy: usize,
     accumulate: bool,
 ) {
-    matmul_xwt_with(Isa::detect(), SKINNY_M_MAX, x, m, k, w, n, y, ldy, accumulate);
+    let isa = Isa::detect();
+    let skinny_m_max = if isa == Isa::Avx512 { SKINNY_M_MAX_AVX512 } else { SKINNY_M_MAX };
+    matmul_xwt_with(isa, skinny_m_max, x, m, k, w, n, y, ldy, accumulate);
 }
 
 /// [`matmul_xwt`] with the instruction set and the skinny/`gemm` crossover

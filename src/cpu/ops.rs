@@ -163,6 +163,11 @@ pub struct AttnArgs<'a> {
 /// and V row is read once per row for the whole group under MQA/GQA). Sequences, and blocks of a
 /// sequence when there are fewer sequences than threads, run in parallel when the work is large.
 pub fn attention(a: &AttnArgs, out: &mut [f32], os: usize, s: &AttnSpec) {
+    let n_keys = s.kv_len + if a.own.is_some() { s.q_len } else { 0 };
+    // Per (sequence, K/V head): the group's query rows × the keys × head_dim multiply-adds, twice.
+    if s.q_len * s.group() * n_keys * s.head_dim >= BLOCKED_ATTN_MIN {
+        return attention_blocked(a, out, os, s);
+    }
     let (hd, g, q_len, kv_len) = (s.head_dim, s.group(), s.q_len, s.kv_len);
     let scale = 1.0 / (hd as f32).sqrt();
     let n_keys = kv_len + if a.own.is_some() { q_len } else { 0 };
@@ -260,6 +265,125 @@ pub fn attention(a: &AttnArgs, out: &mut [f32], os: usize, s: &AttnSpec) {
     } else {
         out.chunks_mut(q_len * os).enumerate().for_each(per_seq);
     }
+}
+
+/// From this many multiply-adds per (sequence, K/V head) on, [`attention`] runs as two matrix
+/// products per head through the skinny GEMM kernel (scores = Q·Kᵀ, out = P·V) instead of one dot
+/// product per (row, key). The VLA experts' attention (50 action rows × up to 8 query heads per
+/// K/V head over ~300–1000 keys of 64–256 dims) is then as fast per multiply-add as their linear
+/// layers; GR00T's (17 rows over ≤ 100 keys) stays below and keeps the direct loop.
+const BLOCKED_ATTN_MIN: usize = 1 << 20;
+
+/// [`attention`] as matrix products: per sequence and K/V head, the cached keys the key mask
+/// admits and the own keys are gathered into contiguous `K [n, hd]` and `Vᵀ [hd, n]`, the
+/// group's query rows (the normal ones; identity rows copy their V) into `Q [m, hd]`; then
+/// `S = Q·Kᵀ·scale`, the own mask and a row-wise softmax over the admitted keys, `O = P·V`.
+/// Masked cached keys are never read; masked own keys get weight 0.
+pub(crate) fn attention_blocked(a: &AttnArgs, out: &mut [f32], os: usize, s: &AttnSpec) {
+    use super::gemm::matmul_xwt;
+    let (hd, g, q_len, kv_len) = (s.head_dim, s.group(), s.q_len, s.kv_len);
+    let scale = 1.0 / (hd as f32).sqrt();
+    let own_len = if a.own.is_some() { q_len } else { 0 };
+    let rows = s.n_seq * q_len;
+    let out = &mut out[s.q_row0 * os..(s.q_row0 + rows) * os];
+    let task = |(j, so): (usize, &mut [f32])| {
+        let kv0 = (j % s.n_kv_seq.max(1)) * kv_len;
+        let seq0 = s.q_row0 + j * q_len;
+        let live: Vec<usize> =
+            (0..kv_len).filter(|&t| a.key_mask.is_none_or(|m| m[kv0 + t] != 0.0)).collect();
+        let normal: Vec<usize> = (0..q_len).filter(|&i| !s.is_identity(j, i)).collect();
+        let nk = live.len() + own_len;
+        let m = normal.len() * g;
+        let (mut qb, mut kb, mut vt, mut sc, mut ob) = (
+            vec![0f32; m * hd],
+            vec![0f32; nk * hd],
+            vec![0f32; hd * nk],
+            vec![0f32; m * nk],
+            vec![0f32; m * hd],
+        );
+        for kvh in 0..s.kv_heads {
+            let c0 = kvh * hd;
+            // Identity rows: their own V (of this K/V head) for every query head of the group.
+            for i in (0..q_len).filter(|&i| s.is_identity(j, i)) {
+                let (v, vs) = a.own.map_or(a.v, |(_, ov, _)| ov);
+                let src = &v[(seq0 + i) * vs + c0..][..hd];
+                for u in 0..g {
+                    so[i * os + (kvh * g + u) * hd..][..hd].copy_from_slice(src);
+                }
+            }
+            if m == 0 {
+                continue;
+            }
+            if nk == 0 {
+                // No key at all: zeros, as for rows whose keys are all masked.
+                for &i in &normal {
+                    so[i * os + kvh * g * hd..][..g * hd].fill(0.0);
+                }
+                continue;
+            }
+            let (own_k, own_v) = match a.own {
+                Some((ok, ov, _)) => (Some(ok), Some(ov)),
+                None => (None, None),
+            };
+            for (r, &t) in live.iter().enumerate() {
+                kb[r * hd..][..hd].copy_from_slice(&a.k.0[(kv0 + t) * a.k.1 + c0..][..hd]);
+                let vr = &a.v.0[(kv0 + t) * a.v.1 + c0..][..hd];
+                for (e, &x) in vr.iter().enumerate() {
+                    vt[e * nk + r] = x;
+                }
+            }
+            if let (Some(ok), Some(ov)) = (own_k, own_v) {
+                for t in 0..q_len {
+                    let r = live.len() + t;
+                    kb[r * hd..][..hd].copy_from_slice(&ok.0[(seq0 + t) * ok.1 + c0..][..hd]);
+                    let vr = &ov.0[(seq0 + t) * ov.1 + c0..][..hd];
+                    for (e, &x) in vr.iter().enumerate() {
+                        vt[e * nk + r] = x;
+                    }
+                }
+            }
+            for (ii, &i) in normal.iter().enumerate() {
+                for u in 0..g {
+                    let src = &a.q.0[(seq0 + i) * a.q.1 + (kvh * g + u) * hd..][..hd];
+                    qb[(ii * g + u) * hd..][..hd].copy_from_slice(src);
+                }
+            }
+            matmul_xwt(&qb, m, hd, &kb, nk, &mut sc, nk, false);
+            let own_mask = a.own.and_then(|(_, _, mask)| mask);
+            for (r, row) in sc.chunks_mut(nk).enumerate() {
+                let i = normal[r / g];
+                let admitted = |t: usize| {
+                    t < live.len() || own_mask.is_none_or(|mk| mk[i * q_len + t - live.len()] != 0.0)
+                };
+                let mut max = f32::NEG_INFINITY;
+                for (t, v) in row.iter_mut().enumerate() {
+                    *v *= scale;
+                    if admitted(t) {
+                        max = max.max(*v);
+                    }
+                }
+                if max == f32::NEG_INFINITY {
+                    // No admitted key: zeros, not a 0/0.
+                    row.fill(0.0);
+                    continue;
+                }
+                let mut denom = 0f32;
+                for (t, v) in row.iter_mut().enumerate() {
+                    *v = if admitted(t) { (*v - max).exp() } else { 0.0 };
+                    denom += *v;
+                }
+                let inv = 1.0 / denom;
+                row.iter_mut().for_each(|v| *v *= inv);
+            }
+            matmul_xwt(&sc, m, nk, &vt, hd, &mut ob, hd, false);
+            for (ii, &i) in normal.iter().enumerate() {
+                for u in 0..g {
+                    so[i * os + (kvh * g + u) * hd..][..hd].copy_from_slice(&ob[(ii * g + u) * hd..][..hd]);
+                }
+            }
+        }
+    };
+    out.par_chunks_mut(q_len * os).enumerate().for_each(task);
 }
 
 /// Rotate-half RoPE in place on rows `row0..row0 + rows` (stride `cols`) for `heads` heads of

@@ -176,8 +176,39 @@ fn case(
     }
 }
 
+/// The matrix-product path ([`super::ops::attention_blocked`]) on the same case, whatever its size.
+fn run_blocked(c: &Case) -> Vec<f32> {
+    let args = super::ops::AttnArgs {
+        q: (&c.q, c.qc),
+        k: (&c.k, c.kc),
+        v: (&c.v, c.kc),
+        key_mask: c.key_mask.as_deref(),
+        own: c.own.as_ref().map(|(ok, ov)| ((&ok[..], c.oc), (&ov[..], c.oc), c.own_mask.as_deref())),
+    };
+    let mut out = c.out0.clone();
+    super::ops::attention_blocked(&args, &mut out, c.qc, &c.spec);
+    out
+}
+
 fn check(c: &Case, what: &str) {
-    assert_close(&run_case(c), &attention_ref(c), 2e-5, what);
+    let want = attention_ref(c);
+    assert_close(&run_case(c), &want, 2e-5, what);
+    assert_close(&run_blocked(c), &want, 2e-5, &format!("{what} (matrix-product path)"));
+}
+
+#[test]
+fn attention_at_the_experts_sizes_matches_the_reference() {
+    // Above the matrix-product threshold: SmolVLA's GQA 15/5 (d 64) over a padded prefix with
+    // the causal own part; π0's MQA (d 256) with identity rows; π0.5's unmasked own part.
+    let causal =
+        |n: usize| -> Vec<f32> { (0..n * n).map(|x| if x % n <= x / n { 1.0 } else { 0.0 }).collect() };
+    let smol = AttnSpec { kv_heads: 5, ..AttnSpec::new(2, 50, 2, 241, 15, 64) };
+    check(&case(smol, 0, true, Some(mask(60, 2 * 241, 0.8)), Some(causal(50)), 61), "SmolVLA-sized");
+    let pi0 = AttnSpec { kv_heads: 1, identity_from: 1, ..AttnSpec::new(2, 20, 1, 300, 8, 256) };
+    check(&case(pi0, 0, true, Some(mask(62, 300, 0.9)), None, 63), "π0-sized, identity stream");
+    let pi05 = AttnSpec { kv_heads: 1, q_row0: 3, ..AttnSpec::new(3, 30, 3, 200, 4, 128) };
+    check(&case(pi05, 1, true, None, None, 64), "π0.5-sized, row offset");
+    assert!(30 * 4 * 230 * 128 >= 1 << 20, "the cases take the matrix-product path");
 }
 
 #[test]
