@@ -826,3 +826,88 @@ fn invalid_op_calls_are_errors_not_panics() {
     let err = g.read(out, 4).expect_err("kv_heads must divide heads");
     assert!(matches!(err, acg::Error::Gpu(_)) && err.to_string().contains("kv_heads 3"), "{err}");
 }
+
+/// A SmolVLA / π0 / π0.5 config of odd test sizes, parsed from JSON as a checkpoint's would be
+/// (the side file — vlm_config.json or gemma_variants.json — in a temp folder).
+fn expert_config(family: &str, chunk: usize, dir: &std::path::Path) -> acg::models::ModelConfig {
+    let root = match family {
+        "smolvla" => {
+            let vlm = serde_json::json!({"text_config": {"hidden_size": 64, "num_attention_heads": 8,
+                "num_key_value_heads": 2, "head_dim": 32, "num_hidden_layers": 6, "rms_norm_eps": 1e-5}});
+            std::fs::write(dir.join("vlm_config.json"), vlm.to_string()).unwrap();
+            serde_json::json!({"type": "smolvla", "chunk_size": chunk, "max_action_dim": 5, "num_steps": 3,
+                "num_vlm_layers": 5, "vlm_model_name": "test/odd"})
+        }
+        _ => {
+            let v = serde_json::json!({"variants": {
+                "t_vlm": {"width": 40, "depth": 4, "mlp_dim": 48, "num_heads": 4, "num_kv_heads": 1, "head_dim": 32},
+                "t_exp": {"width": 36, "depth": 4, "mlp_dim": 50, "num_heads": 4, "num_kv_heads": 1, "head_dim": 32}}});
+            std::fs::write(dir.join("gemma_variants.json"), v.to_string()).unwrap();
+            serde_json::json!({"type": family, "chunk_size": chunk, "max_action_dim": 5, "max_state_dim": 7,
+                "num_inference_steps": 3, "paligemma_variant": "t_vlm", "action_expert_variant": "t_exp"})
+        }
+    };
+    acg::models::ModelConfig::from_json_in(&root, Some(dir)).unwrap()
+}
+
+/// Random experts of each family on the GPU against the CPU, every guidance kind (ACG and its
+/// sequential schedule, incoherent, CFG over a shorter unconditional prefix, WNG, both
+/// smoothings, ensemble, Self-GAD), padded prefixes of B = 2 and 3 items; the larger prefix takes
+/// the CPU's matrix-product attention path.
+#[test]
+fn random_experts_match_cpu() {
+    use acg::synthetic::{random_expert_weights, random_prefix_observation};
+    use acg::Prior;
+    use GuidanceKind::*;
+    let Some(be) = gpu() else { return };
+    let mut be = Some(be);
+    for (family, chunk, prefix, batch) in [("smolvla", 30, 300, 2), ("pi0", 25, 300, 2), ("pi05", 9, 13, 3)] {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = expert_config(family, chunk, dir.path());
+        let arch = cfg.expert_arch().unwrap().clone();
+        let g = be.take().unwrap_or_else(|| gpu().expect("gpu"));
+        let mut gp = Policy::new(g, random_expert_weights(&cfg, 5)).unwrap();
+        let mut cp = Policy::new(CpuBackend::new(), random_expert_weights(&cfg, 5)).unwrap();
+        let mut obs = random_prefix_observation(&arch, batch, prefix, 17);
+        // Padding: item 0 loses its last tokens, item 1 a hole in the middle.
+        let p = obs.prefix.as_mut().unwrap();
+        for t in prefix - 4..prefix {
+            p.mask[t] = false;
+        }
+        for t in 2..5 {
+            p.mask[prefix + t] = false;
+        }
+        let u = random_prefix_observation(&arch, batch, prefix / 2 + 1, 18).prefix.unwrap();
+        let shape = u.shape();
+        let obs = obs.with_prefix_uncond(u.keys, u.values, shape, u.mask).unwrap();
+        let info = gp.info().clone();
+        let blocks = info.default_acg_blocks.clone();
+        let prior = Prior::new(
+            (0..batch * info.horizon * info.action_dim).map(|i| (i % 7) as f32 * 0.1).collect(),
+            info.horizon,
+        );
+        let runs: Vec<(GuidanceKind, Vec<usize>, Option<Prior>)> = vec![
+            (Vanilla, vec![], None),
+            (Acg, blocks.clone(), None),
+            (AcgSequential, blocks.clone(), None),
+            (Incoherent, vec![arch.self_attention_layers()[0]], None),
+            (Cfg, vec![], None),
+            (Wng, vec![1, 3], None),
+            (SmoothAction, vec![], None),
+            (SmoothFeature, vec![0, 2], None),
+            (Ensemble, vec![], None),
+            (Acg, blocks.clone(), Some(prior)),
+        ];
+        for (i, (kind, blocks, prior)) in runs.into_iter().enumerate() {
+            let guidance =
+                Guidance { kind, blocks: blocks.clone(), sigma: 0.8, n: 2, ..Guidance::acg(2.5, vec![]) };
+            let opts = SampleOptions { steps: Some(3), guidance, prior, ..Default::default() };
+            let noise = Noise::Seed(40 + i as u64);
+            let got = gp.sample(&obs, &noise, &opts).unwrap();
+            let want = cp.sample(&obs, &noise, &opts).unwrap();
+            let err = rel_l2(&got.data, &want.data);
+            println!("{family:<8} {kind:<15} {blocks:?} prior={}: rel L2 {err:.2e}", opts.prior.is_some());
+            assert!(err <= TOL, "{family} {kind}: rel L2 {err:.3e} > {TOL:e}");
+        }
+    }
+}
