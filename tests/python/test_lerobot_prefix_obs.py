@@ -129,3 +129,38 @@ def test_rejects_unprepared_batch():
     del batch["observation.language.tokens"]
     with pytest.raises(KeyError, match="observation.language.tokens"):
         po.prefix_obs(policy, batch)
+
+
+def _acg_binary():
+    """The engine's CLI (`cargo build --release`, or ACG_BIN)."""
+    exe = Path(os.environ.get("ACG_BIN", ROOT / "target" / "release" / "acg"))
+    if not exe.is_file():
+        pytest.skip(f"the acg binary is not built ({exe}; run `cargo build --release` or set ACG_BIN)")
+    return exe
+
+
+@pytest.mark.parametrize("family", ["smolvla", "pi0", "pi05"])
+@pytest.mark.parametrize("guidance", ["vanilla", "cfg"])
+def test_engine_samples_the_helper_obs_to_the_golden_actions(family, guidance, tmp_path):
+    """The OBS file the helper writes loads through the engine (`acg sample`, i.e.
+    Observation::from_file) and samples to the fixture's expected actions (LeRobot's)."""
+    _needs_family(family)
+    exe = _acg_binary()
+    from safetensors.torch import save_file
+    torch.set_num_threads(1)
+    _, policy = lv.load_policy(FIX / family / "f32")
+    batch, uncond = _batches(family)
+    obs = tmp_path / "obs.safetensors"
+    po.write_prefix_obs(policy, batch, obs, uncond_batch=uncond)
+    name = "vanilla_b2" if guidance == "vanilla" else "cfg_b2_s3"
+    case, want = _case(family, name)
+    noise = tmp_path / "noise.safetensors"
+    save_file({"noise": want["noise"].contiguous()}, str(noise))
+    out = tmp_path / "actions.safetensors"
+    args = [str(exe), "sample", "--model", str(FIX / family / "f32"), "--input", str(obs), "--noise", str(noise),
+            "--out", str(out), "--guidance", guidance, "--scale", str(case["scale"]), "--device", "cpu"]
+    r = subprocess.run(args, capture_output=True, text=True, env={**os.environ, "XDG_RUNTIME_DIR": str(tmp_path)})
+    assert r.returncode == 0, r.stderr
+    got = load_file(str(out))["actions"]
+    rel = ((got - want["actions"]).norm() / want["actions"].norm()).item()
+    assert rel <= 1e-4, f"{family} {guidance}: engine vs LeRobot rel L2 {rel:.2e}"
