@@ -294,96 +294,117 @@ pub(crate) fn attention_blocked(a: &AttnArgs, out: &mut [f32], os: usize, s: &At
         let normal: Vec<usize> = (0..q_len).filter(|&i| !s.is_identity(j, i)).collect();
         let nk = live.len() + own_len;
         let m = normal.len() * g;
-        let (mut qb, mut kb, mut vt, mut sc, mut ob) = (
-            vec![0f32; m * hd],
-            vec![0f32; nk * hd],
-            vec![0f32; hd * nk],
-            vec![0f32; m * nk],
-            vec![0f32; m * hd],
-        );
-        for kvh in 0..s.kv_heads {
-            let c0 = kvh * hd;
-            // Identity rows: their own V (of this K/V head) for every query head of the group.
-            for i in (0..q_len).filter(|&i| s.is_identity(j, i)) {
-                let (v, vs) = a.own.map_or(a.v, |(_, ov, _)| ov);
-                let src = &v[(seq0 + i) * vs + c0..][..hd];
-                for u in 0..g {
-                    so[i * os + (kvh * g + u) * hd..][..hd].copy_from_slice(src);
+        with_scratch(2 * m * hd + 2 * nk * hd + m * nk, |buf| {
+            let (qb, rest) = buf.split_at_mut(m * hd);
+            let (kb, rest) = rest.split_at_mut(nk * hd);
+            let (vt, rest) = rest.split_at_mut(hd * nk);
+            let (sc, ob) = rest.split_at_mut(m * nk);
+            for kvh in 0..s.kv_heads {
+                let c0 = kvh * hd;
+                // Identity rows: their own V (of this K/V head) for every query head of the group.
+                for i in (0..q_len).filter(|&i| s.is_identity(j, i)) {
+                    let (v, vs) = a.own.map_or(a.v, |(_, ov, _)| ov);
+                    let src = &v[(seq0 + i) * vs + c0..][..hd];
+                    for u in 0..g {
+                        so[i * os + (kvh * g + u) * hd..][..hd].copy_from_slice(src);
+                    }
                 }
-            }
-            if m == 0 {
-                continue;
-            }
-            if nk == 0 {
-                // No key at all: zeros, as for rows whose keys are all masked.
-                for &i in &normal {
-                    so[i * os + kvh * g * hd..][..g * hd].fill(0.0);
+                if m == 0 {
+                    continue;
                 }
-                continue;
-            }
-            let (own_k, own_v) = match a.own {
-                Some((ok, ov, _)) => (Some(ok), Some(ov)),
-                None => (None, None),
-            };
-            for (r, &t) in live.iter().enumerate() {
-                kb[r * hd..][..hd].copy_from_slice(&a.k.0[(kv0 + t) * a.k.1 + c0..][..hd]);
-                let vr = &a.v.0[(kv0 + t) * a.v.1 + c0..][..hd];
-                for (e, &x) in vr.iter().enumerate() {
-                    vt[e * nk + r] = x;
+                if nk == 0 {
+                    // No key at all: zeros, as for rows whose keys are all masked.
+                    for &i in &normal {
+                        so[i * os + kvh * g * hd..][..g * hd].fill(0.0);
+                    }
+                    continue;
                 }
-            }
-            if let (Some(ok), Some(ov)) = (own_k, own_v) {
-                for t in 0..q_len {
-                    let r = live.len() + t;
-                    kb[r * hd..][..hd].copy_from_slice(&ok.0[(seq0 + t) * ok.1 + c0..][..hd]);
-                    let vr = &ov.0[(seq0 + t) * ov.1 + c0..][..hd];
+                let (own_k, own_v) = match a.own {
+                    Some((ok, ov, _)) => (Some(ok), Some(ov)),
+                    None => (None, None),
+                };
+                for (r, &t) in live.iter().enumerate() {
+                    kb[r * hd..][..hd].copy_from_slice(&a.k.0[(kv0 + t) * a.k.1 + c0..][..hd]);
+                    let vr = &a.v.0[(kv0 + t) * a.v.1 + c0..][..hd];
                     for (e, &x) in vr.iter().enumerate() {
                         vt[e * nk + r] = x;
                     }
                 }
-            }
-            for (ii, &i) in normal.iter().enumerate() {
-                for u in 0..g {
-                    let src = &a.q.0[(seq0 + i) * a.q.1 + (kvh * g + u) * hd..][..hd];
-                    qb[(ii * g + u) * hd..][..hd].copy_from_slice(src);
-                }
-            }
-            matmul_xwt(&qb, m, hd, &kb, nk, &mut sc, nk, false);
-            let own_mask = a.own.and_then(|(_, _, mask)| mask);
-            for (r, row) in sc.chunks_mut(nk).enumerate() {
-                let i = normal[r / g];
-                let admitted = |t: usize| {
-                    t < live.len() || own_mask.is_none_or(|mk| mk[i * q_len + t - live.len()] != 0.0)
-                };
-                let mut max = f32::NEG_INFINITY;
-                for (t, v) in row.iter_mut().enumerate() {
-                    *v *= scale;
-                    if admitted(t) {
-                        max = max.max(*v);
+                if let (Some(ok), Some(ov)) = (own_k, own_v) {
+                    for t in 0..q_len {
+                        let r = live.len() + t;
+                        kb[r * hd..][..hd].copy_from_slice(&ok.0[(seq0 + t) * ok.1 + c0..][..hd]);
+                        let vr = &ov.0[(seq0 + t) * ov.1 + c0..][..hd];
+                        for (e, &x) in vr.iter().enumerate() {
+                            vt[e * nk + r] = x;
+                        }
                     }
                 }
-                if max == f32::NEG_INFINITY {
-                    // No admitted key: zeros, not a 0/0.
-                    row.fill(0.0);
-                    continue;
+                for (ii, &i) in normal.iter().enumerate() {
+                    for u in 0..g {
+                        let src = &a.q.0[(seq0 + i) * a.q.1 + (kvh * g + u) * hd..][..hd];
+                        qb[(ii * g + u) * hd..][..hd].copy_from_slice(src);
+                    }
                 }
-                let mut denom = 0f32;
-                for (t, v) in row.iter_mut().enumerate() {
-                    *v = if admitted(t) { (*v - max).exp() } else { 0.0 };
-                    denom += *v;
+                matmul_xwt(qb, m, hd, kb, nk, sc, nk, false);
+                let own_mask = a.own.and_then(|(_, _, mask)| mask);
+                for (r, row) in sc.chunks_mut(nk).enumerate() {
+                    let i = normal[r / g];
+                    let admitted = |t: usize| {
+                        t < live.len() || own_mask.is_none_or(|mk| mk[i * q_len + t - live.len()] != 0.0)
+                    };
+                    let mut max = f32::NEG_INFINITY;
+                    for (t, v) in row.iter_mut().enumerate() {
+                        *v *= scale;
+                        if admitted(t) {
+                            max = max.max(*v);
+                        }
+                    }
+                    if max == f32::NEG_INFINITY {
+                        // No admitted key: zeros, not a 0/0.
+                        row.fill(0.0);
+                        continue;
+                    }
+                    let mut denom = 0f32;
+                    for (t, v) in row.iter_mut().enumerate() {
+                        *v = if admitted(t) { (*v - max).exp() } else { 0.0 };
+                        denom += *v;
+                    }
+                    let inv = 1.0 / denom;
+                    row.iter_mut().for_each(|v| *v *= inv);
                 }
-                let inv = 1.0 / denom;
-                row.iter_mut().for_each(|v| *v *= inv);
+                matmul_xwt(sc, m, nk, vt, hd, ob, hd, false);
+                for (ii, &i) in normal.iter().enumerate() {
+                    for u in 0..g {
+                        so[i * os + (kvh * g + u) * hd..][..hd]
+                            .copy_from_slice(&ob[(ii * g + u) * hd..][..hd]);
+                    }
+                }
             }
-            matmul_xwt(&sc, m, nk, &vt, hd, &mut ob, hd, false);
-            for (ii, &i) in normal.iter().enumerate() {
-                for u in 0..g {
-                    so[i * os + (kvh * g + u) * hd..][..hd].copy_from_slice(&ob[(ii * g + u) * hd..][..hd]);
-                }
-            }
-        }
+        });
     };
     out.par_chunks_mut(q_len * os).enumerate().for_each(task);
+}
+
+thread_local! {
+    /// [`attention_blocked`]'s gather and score buffers, kept between calls: a per-call allocation
+    /// of a few MB costs fresh zeroed pages (page faults) every layer.
+    static ATTN_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on `len` scratch floats (contents unspecified: every use writes before it reads).
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    ATTN_SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                buf.resize(len, 0.0);
+            }
+            f(&mut buf[..len])
+        }
+        // Re-entered on this thread (a rayon worker running another attention task while its
+        // products wait): a private buffer.
+        Err(_) => f(&mut vec![0f32; len]),
+    })
 }
 
 /// Rotate-half RoPE in place on rows `row0..row0 + rows` (stride `cols`) for `heads` heads of
