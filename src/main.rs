@@ -124,7 +124,8 @@ enum Cmd {
         /// Checkpoint folder: config.json and model.safetensors (or the shards of its index).
         #[arg(long)]
         model: PathBuf,
-        /// safetensors with vl_embeds [B,S,D], state [B,state_dim], embodiment_id [B].
+        /// safetensors with vl_embeds [B,S,D], state [B,state_dim], embodiment_id [B] (GR00T), or
+        /// prefix_keys, prefix_values [L,B,P,G,d] and prefix_mask [B,P] (SmolVLA, π0 + state, π0.5).
         #[arg(long)]
         input: PathBuf,
         /// Where to write `actions` [B,T,A] (atomically; never a file the command reads).

@@ -409,6 +409,9 @@ impl Observation {
     }
 }
 
+/// A prefix set as read from a file: keys, values, `[L, B, P, G, d]`, mask.
+type PrefixParts = (Vec<f32>, Vec<f32>, [usize; 5], Vec<bool>);
+
 /// The prefix-KV experts' observation file (see [`Observation::from_file`]).
 fn prefix_from_file(path: &Path, st: &SafeTensors) -> Result<Observation> {
     for gr00t in ["vl_embeds", "vl_embeds_uncond", "embodiment_id", "vl_attention_mask", "image_mask"] {
@@ -420,7 +423,7 @@ fn prefix_from_file(path: &Path, st: &SafeTensors) -> Result<Observation> {
             ));
         }
     }
-    let set = |suffix: &str| -> Result<(Vec<f32>, Vec<f32>, [usize; 5], Vec<bool>)> {
+    let set = |suffix: &str| -> Result<PrefixParts> {
         let (kn, vn, mn) = (
             format!("prefix_keys{suffix}"),
             format!("prefix_values{suffix}"),

@@ -130,7 +130,8 @@ fn missing_wrong_and_unexpected_tensors_are_named() {
 
 #[test]
 fn bad_configs_are_named() {
-    let cases: Vec<(&str, &str, Box<dyn FnOnce(&mut serde_json::Value)>, Vec<&str>)> = vec![
+    type Edit = Box<dyn FnOnce(&mut serde_json::Value)>;
+    let cases: Vec<(&str, &str, Edit, Vec<&str>)> = vec![
         (
             "smolvla",
             "config.json",
@@ -277,7 +278,7 @@ fn observation_errors_name_the_tensor_and_shape() {
     let e = obs
         .clone()
         .with_prefix_uncond(
-            vec![0.0; 4 * 2 * 3 * 1 * 16],
+            vec![0.0; 4 * 2 * 3 * 16],
             vec![0.0; 4 * 2 * 3 * 16],
             [4, 2, 3, 1, 16],
             vec![true; 6],

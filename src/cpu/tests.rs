@@ -208,7 +208,6 @@ fn attention_at_the_experts_sizes_matches_the_reference() {
     check(&case(pi0, 0, true, Some(mask(62, 300, 0.9)), None, 63), "π0-sized, identity stream");
     let pi05 = AttnSpec { kv_heads: 1, q_row0: 3, ..AttnSpec::new(3, 30, 3, 200, 4, 128) };
     check(&case(pi05, 1, true, None, None, 64), "π0.5-sized, row offset");
-    assert!(30 * 4 * 230 * 128 >= 1 << 20, "the cases take the matrix-product path");
 }
 
 #[test]

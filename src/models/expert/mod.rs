@@ -613,41 +613,6 @@ pub(crate) fn common_checks(root: &serde_json::Value, action_dim: usize) -> std:
     Ok(())
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn time_embedding_matches_the_reference_formula() {
-        // t = 1: φ_0 = 2π/min_period; the last frequency uses max_period exactly.
-        let e = time_embedding(1.0, 8, 4e-3, 4.0);
-        let phi0 = 2.0 * std::f64::consts::PI / 4e-3;
-        assert_eq!(e[0], phi0.sin() as f32);
-        assert_eq!(e[4], phi0.cos() as f32);
-        let phi3 = 2.0 * std::f64::consts::PI / 4.0;
-        assert_eq!(e[3], phi3.sin() as f32);
-        assert_eq!(time_embedding(0.0, 4, 4e-3, 4.0), vec![0.0, 0.0, 1.0, 1.0]);
-    }
-
-    #[test]
-    fn step_times_run_from_one_down() {
-        assert_eq!(step_time(0, 10), 1.0);
-        assert_eq!(step_time(5, 10), 0.5);
-        assert_eq!(step_time(9, 10), (1.0f64 - 0.9f64) as f32);
-    }
-
-    #[test]
-    fn rope_rows_are_cos_then_sin() {
-        for style in [RopeStyle::SmolVla, RopeStyle::Gemma] {
-            let r = rope_row(style, 0, 6);
-            assert_eq!(r, vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
-            let r = rope_row(style, 3, 4);
-            assert!((r[0] - 3f32.cos()).abs() < 1e-6 && (r[2] - 3f32.sin()).abs() < 1e-6);
-            assert!((r[1] - 0.03f32.cos()).abs() < 1e-6 && (r[3] - 0.03f32.sin()).abs() < 1e-6);
-        }
-    }
-}
-
 /// A prefix-KV expert on a backend, as the sampler drives it.
 pub struct ExpertModel {
     spec: crate::models::ModelSpec,
@@ -707,5 +672,40 @@ impl<B: crate::backend::Backend> crate::models::ActionModel<B> for ExpertModel {
         slot: usize,
     ) -> Result<()> {
         self.model.velocity(be, step, x, streams, plan, out, slot)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn time_embedding_matches_the_reference_formula() {
+        // t = 1: φ_0 = 2π/min_period; the last frequency uses max_period exactly.
+        let e = time_embedding(1.0, 8, 4e-3, 4.0);
+        let phi0 = 2.0 * std::f64::consts::PI / 4e-3;
+        assert_eq!(e[0], phi0.sin() as f32);
+        assert_eq!(e[4], phi0.cos() as f32);
+        let phi3 = 2.0 * std::f64::consts::PI / 4.0;
+        assert_eq!(e[3], phi3.sin() as f32);
+        assert_eq!(time_embedding(0.0, 4, 4e-3, 4.0), vec![0.0, 0.0, 1.0, 1.0]);
+    }
+
+    #[test]
+    fn step_times_run_from_one_down() {
+        assert_eq!(step_time(0, 10), 1.0);
+        assert_eq!(step_time(5, 10), 0.5);
+        assert_eq!(step_time(9, 10), (1.0f64 - 0.9f64) as f32);
+    }
+
+    #[test]
+    fn rope_rows_are_cos_then_sin() {
+        for style in [RopeStyle::SmolVla, RopeStyle::Gemma] {
+            let r = rope_row(style, 0, 6);
+            assert_eq!(r, vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
+            let r = rope_row(style, 3, 4);
+            assert!((r[0] - 3f32.cos()).abs() < 1e-6 && (r[2] - 3f32.sin()).abs() < 1e-6);
+            assert!((r[1] - 0.03f32.cos()).abs() < 1e-6 && (r[3] - 0.03f32.sin()).abs() < 1e-6);
+        }
     }
 }

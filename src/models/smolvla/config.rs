@@ -93,7 +93,7 @@ impl SmolVlaConfig {
                 "`num_expert_layers` = {num_expert_layers} differs from the {l} VLM layers: experts with fewer layers than the VLM are not supported"
             )));
         }
-        if !(mult > 0.0) {
+        if mult.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
             return Err(cfg_err(format!("`expert_width_multiplier` must be positive, found {mult}")));
         }
         // Python's int(hidden · multiplier).
