@@ -43,6 +43,41 @@ pub fn time_chunks(
     Ok(Timing { p50_ms: percentile(&ms, 50.0), p95_ms: percentile(&ms, 95.0), reps })
 }
 
+/// Times several configurations on a shared, drifting machine: one warm-up chunk each, then `reps`
+/// rounds in which every configuration runs one timed chunk in turn (A B C A B C …), so a slow
+/// spell hits all of them alike. Returns each configuration's timing and, for each, the median
+/// over rounds of its time divided by configuration 0's in the same round (the paired ratio).
+pub fn time_interleaved(
+    policy: &mut AnyPolicy,
+    obs: &Observation,
+    opts: &[SampleOptions],
+    reps: usize,
+) -> Result<Vec<(Timing, f64)>> {
+    for (i, o) in opts.iter().enumerate() {
+        policy.sample(obs, &Noise::Seed(i as u64), o)?;
+    }
+    let mut ms = vec![Vec::with_capacity(reps); opts.len()];
+    for r in 0..reps {
+        for (i, o) in opts.iter().enumerate() {
+            let t = Instant::now();
+            policy.sample(obs, &Noise::Seed(1000 + r as u64), o)?;
+            ms[i].push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let out = ms
+        .iter()
+        .map(|m| {
+            let mut ratios: Vec<f64> = m.iter().zip(&ms[0]).map(|(a, b)| a / b).collect();
+            ratios.sort_by(|a, b| a.total_cmp(b));
+            let mut sorted = m.clone();
+            sorted.sort_by(|a, b| a.total_cmp(b));
+            let t = Timing { p50_ms: percentile(&sorted, 50.0), p95_ms: percentile(&sorted, 95.0), reps };
+            (t, percentile(&ratios, 50.0))
+        })
+        .collect();
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::percentile;

@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
-use acg::bench::time_chunks;
+use acg::bench::time_interleaved;
 use acg::checkpoint::{expected_tensors, Checkpoint};
 use acg::device::{AnyPolicy, DeviceChoice};
 use acg::error::escape;
@@ -178,7 +178,8 @@ enum Cmd {
         /// Observations per chunk, 1..=4096 (× ensemble draws).
         #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
         batch: usize,
-        /// Timed chunks per guidance, 1..=10000 (after one warm-up chunk).
+        /// Timed chunks per guidance, 1..=10000 (after one warm-up chunk each), interleaved: round
+        /// r runs one chunk of every guidance in turn.
         #[arg(long, default_value_t = 5, allow_negative_numbers = true)]
         reps: usize,
         /// One JSON object per line instead of a table.
@@ -713,7 +714,7 @@ fn bench(
     let (batch, vl_tokens) = (size.batch, tokens);
     if !json {
         println!(
-            "model: {label}; device: {}; steps {steps}, batch {batch}, {vl_tokens} {} tokens; 1 warm-up + {} timed chunks",
+            "model: {label}; device: {}; steps {steps}, batch {batch}, {vl_tokens} {} tokens; 1 warm-up each, then {} interleaved rounds",
             policy.device_name(),
             if spec.config.gr00t().is_some() { "VL" } else { "prefix" },
             size.reps
@@ -723,21 +724,23 @@ fn bench(
         }
         println!("{:<16} {:>12} {:>12} {:>10}", "guidance", "p50 ms", "p95 ms", "÷ vanilla");
     }
-    let mut vanilla_p50 = None;
-    for g in &gs {
-        let t = time_chunks(&mut policy, &obs, &opts_for(g), 1, size.reps)?;
-        if g.kind == GuidanceKind::Vanilla {
-            vanilla_p50 = Some(t.p50_ms);
-        }
+    // Interleaved rounds (one chunk of each guidance in turn): the shared machine's drift hits all
+    // alike, and the ratio to vanilla is the median of same-round ratios.
+    let opts: Vec<SampleOptions> = gs.iter().map(opts_for).collect();
+    let timings = time_interleaved(&mut policy, &obs, &opts, size.reps)?;
+    let first_is_vanilla = gs.first().map(|g| g.kind) == Some(GuidanceKind::Vanilla);
+    for (g, (t, ratio)) in gs.iter().zip(&timings) {
+        let ratio = first_is_vanilla.then_some(*ratio);
         if json {
             println!(
                 "{}",
                 serde_json::json!({"guidance": g.kind.name(), "device": policy.device_name(), "steps": steps,
                     "batch": batch, "vl_tokens": vl_tokens, "scale": g.scale, "blocks": g.blocks,
-                    "p50_ms": t.p50_ms, "p95_ms": t.p95_ms})
+                    "p50_ms": t.p50_ms, "p95_ms": t.p95_ms, "ratio_to_vanilla": ratio,
+                    "model": spec.info.variant})
             );
         } else {
-            let ratio = vanilla_p50.map(|v| format!("{:.2}×", t.p50_ms / v)).unwrap_or_else(|| "-".into());
+            let ratio = ratio.map(|r| format!("{r:.2}×")).unwrap_or_else(|| "-".into());
             println!("{:<16} {:>12.1} {:>12.1} {:>10}", g.kind.name(), t.p50_ms, t.p95_ms, ratio);
         }
     }

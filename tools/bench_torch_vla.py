@@ -24,6 +24,8 @@ never touches, is shrunk so that the model fits in memory quickly):
 Precision: f32, or LeRobot's bf16 (SmolVLA: VLM + expert bf16, projections f32 — what LeRobot runs
 when the VLM is loaded in bf16; π0/π0.5: `dtype: bfloat16`, i.e. to_bfloat16_for_selected_params).
 Threads: torch.set_num_threads(--threads) (default 2). JSON lines: one object per (precision, guidance).
+Timing: one warm-up chunk per guidance, then --reps rounds that run one chunk of each guidance in turn;
+ratio_to_vanilla is the median over rounds of the same-round ratio.
 """
 
 from __future__ import annotations
@@ -125,23 +127,28 @@ def main():
         obs = lv.Obs(keys, vals, torch.ones(B, P, dtype=torch.bool),
                      torch.randn(B, 32) if fam == "pi0" else None)
         noise = torch.randn(B, pol.config.chunk_size, pol.config.max_action_dim)
-        res = {}
-        for g in args.guidance.split(","):
-            kw = dict(guidance=g, scale=3.0, layers=layers) if g == "acg" else dict(guidance=g)
-            lv.sample(pol, fam, obs, noise, args.steps, **kw)  # warm-up
-            ts = []
-            for _ in range(args.reps):
+        # Interleaved rounds (one chunk of each guidance in turn) so that the shared machine's drift
+        # hits every guidance alike; the ratio to vanilla is the median of same-round ratios.
+        gs = args.guidance.split(",")
+        kws = {g: (dict(guidance=g, scale=3.0, layers=layers) if g == "acg" else dict(guidance=g)) for g in gs}
+        for g in gs:
+            lv.sample(pol, fam, obs, noise, args.steps, **kws[g])  # warm-up
+        ts = {g: [] for g in gs}
+        for _ in range(args.reps):
+            for g in gs:
                 t0 = time.perf_counter()
-                lv.sample(pol, fam, obs, noise, args.steps, **kw)
-                ts.append((time.perf_counter() - t0) * 1e3)
-            ts.sort()
-            p50 = statistics.median(ts)
-            p95 = ts[min(len(ts) - 1, int(round(0.95 * (len(ts) - 1))))]
-            res[g] = p50
+                lv.sample(pol, fam, obs, noise, args.steps, **kws[g])
+                ts[g].append((time.perf_counter() - t0) * 1e3)
+        for g in gs:
+            v = sorted(ts[g])
+            p50 = statistics.median(v)
+            p95 = v[min(len(v) - 1, int(round(0.95 * (len(v) - 1))))]
+            ratio = (statistics.median([a / b for a, b in zip(ts[g], ts["vanilla"])])
+                     if "vanilla" in ts else None)
             rec = {"family": fam, "precision": prec, "guidance": g, "blocks": layers if g == "acg" else [],
                    "steps": args.steps, "chunk": pol.config.chunk_size, "prefix_len": P, "batch": B,
                    "threads": args.threads, "reps": args.reps, "p50_ms": round(p50, 1), "p95_ms": round(p95, 1),
-                   "ratio_to_vanilla": round(p50 / res["vanilla"], 3) if "vanilla" in res else None,
+                   "ratio_to_vanilla": round(ratio, 3) if ratio is not None else None,
                    "expert_params_M": round(n_exp / 1e6, 1), "torch": torch.__version__}
             if args.json:
                 print(json.dumps(rec), flush=True)
