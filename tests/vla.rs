@@ -238,3 +238,39 @@ fn checkpoints_read_only_the_expert() {
         }
     }
 }
+
+/// A sharded LeRobot checkpoint whose VLM shard is absent still loads: that shard is never
+/// opened, and `acg info` counts its tensors (names only) among the skipped.
+#[test]
+fn vlm_shards_are_never_opened() {
+    let src = vla_dir("pi0").join("f32");
+    let tmp = tempfile::tempdir().unwrap();
+    for f in ["config.json", "gemma_variants.json"] {
+        std::fs::copy(src.join(f), tmp.path().join(f)).unwrap();
+    }
+    let bytes = std::fs::read(src.join("model.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let ck = acg::checkpoint::Checkpoint::open(&src).unwrap();
+    let mut map = serde_json::Map::new();
+    let mut expert = Vec::new();
+    for (name, view) in st.tensors() {
+        let file = if ck.model.wants(&name) { "model-expert.safetensors" } else { "model-vlm.safetensors" };
+        map.insert(name.clone(), file.into());
+        if ck.model.wants(&name) {
+            expert.push((name, view));
+        }
+    }
+    std::fs::write(tmp.path().join("model-expert.safetensors"), safetensors::serialize(expert, None).unwrap()).unwrap();
+    let index = serde_json::json!({"metadata": {}, "weight_map": map});
+    std::fs::write(tmp.path().join("model.safetensors.index.json"), index.to_string()).unwrap();
+    let sharded = acg::checkpoint::Checkpoint::open(tmp.path()).unwrap();
+    let groups = sharded.skipped_groups();
+    assert!(groups.iter().all(|g| g.3), "shapes of a never-opened shard are unknown: {groups:?}");
+    let skipped: usize = groups.iter().map(|g| g.1).sum();
+    let all: usize = ck.skipped_groups().iter().map(|g| g.1).sum();
+    assert_eq!(skipped, all);
+    let mut p = Policy::new(acg::cpu::CpuBackend::new(), sharded.load().unwrap()).unwrap();
+    let c = vla_cases("pi0").into_iter().find(|c| c.name == "vanilla_b2").unwrap();
+    let got = p.sample(&c.obs, &Noise::Given(c.noise.clone()), &c.options()).unwrap();
+    assert!(rel_l2(&got.data, &c.expected) <= TOL);
+}
