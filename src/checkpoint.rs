@@ -52,7 +52,7 @@ impl Checkpoint {
         let config_path = dir.join("config.json");
         let root = read_config_json(&config_path)?;
         let cfg_err = |msg: String| Error::Config { path: config_path.clone(), msg };
-        let model = ModelConfig::from_json(&root).map_err(cfg_err)?;
+        let mut model = ModelConfig::from_config_file(&root, &config_path)?;
         let recommended = Recommendation::from_json(&root).map_err(cfg_err)?;
         let files = TensorFiles::open(dir, &|name| model.wants(name))?;
         let (num_embodiments, selected) = model.validate(&files)?;
@@ -117,6 +117,7 @@ impl Checkpoint {
     /// never lets an output overwrite one of them).
     pub fn read_paths(&self) -> Vec<PathBuf> {
         let mut v = vec![self.dir.join("config.json")];
+        v.extend(self.model.other_config_files());
         let index = self.dir.join("model.safetensors.index.json");
         if crate::io::exists(&index) {
             v.push(index);

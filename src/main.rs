@@ -20,6 +20,7 @@ use acg::gpu::{GpuBackend, GpuOptions, Precision};
 use acg::guidance::{parse_blocks, DEFAULT_ENSEMBLE, DEFAULT_SCALE, DEFAULT_SIGMA};
 use acg::io::{available_memory, check_output, human_bytes};
 use acg::metrics::{atv, jerk_rms};
+use acg::models::gr00t::{BaseModel, BlockKind, TensorLayout, LEROBOT_TENSOR_PREFIX, TENSOR_PREFIX};
 use acg::models::ModelConfig;
 use acg::observation::{read_noise, write_f32};
 use acg::sampler::{check_request, MAX_BATCH, MAX_STEPS};
@@ -157,16 +158,17 @@ enum Cmd {
         /// Checkpoint folder (its recommended ACG settings are the defaults).
         #[arg(long, conflicts_with = "synthetic", required_unless_present = "synthetic")]
         model: Option<PathBuf>,
-        /// n1-2b | tiny: random weights of that size, built in memory.
+        /// n1-2b | n1.5-3b | n1.6-3b | n1.7 | tiny: random weights of that size (the released
+        /// heads' configs), built in memory; N1.6/N1.7 observations get image and text tokens.
         #[arg(long)]
         synthetic: Option<String>,
         #[command(flatten)]
         dev: DeviceArgs,
         #[command(flatten)]
         g: GuidanceArgs,
-        /// Euler steps per chunk, 1..=10000.
-        #[arg(long, default_value_t = 16, allow_negative_numbers = true)]
-        steps: usize,
+        /// Euler steps per chunk, 1..=10000 (default: the model's own, 16 for N1, 4 for N1.5+).
+        #[arg(long, allow_negative_numbers = true)]
+        steps: Option<usize>,
         /// VL tokens per observation, 1..=16384.
         #[arg(long, default_value_t = 100, allow_negative_numbers = true)]
         vl_tokens: usize,
@@ -448,13 +450,41 @@ fn info(model: &Path) -> Result<()> {
         ck.num_parameters(),
         ck.dtypes().into_iter().collect::<Vec<_>>().join(", ")
     );
+    match (&c.tensor_layout, &c.base_model) {
+        (TensorLayout::Isaac, _) => println!("  layout: Isaac-GR00T ({TENSOR_PREFIX}*)"),
+        (TensorLayout::LeRobot, base) => {
+            let from = match base {
+                Some(BaseModel::Folder(p)) => format!("base config {}", p.display()),
+                Some(BaseModel::Released(id)) => {
+                    format!("the released config of {id}, widths from the tensors")
+                }
+                None => "the policy's config".into(),
+            };
+            println!("  layout: LeRobot saved policy ({LEROBOT_TENSOR_PREFIX}*), head config from {from}")
+        }
+    }
     println!(
         "  embodiments E = {} (config max_num_embodiments = {})",
         ck.num_embodiments, c.max_num_embodiments
     );
+    let history = match c.state_history_length {
+        1 => String::new(),
+        n => format!(" × state_history_length {n} = {}", c.state_width()),
+    };
     println!(
-        "  action_dim A = {}, action_horizon T = {}, max_state_dim = {}",
+        "  action_dim A = {}, action_horizon T = {}, max_state_dim = {}{history}",
         c.action_dim, c.action_horizon, c.max_state_dim
+    );
+    let vl_sa = match &c.vl_self_attention {
+        Some(v) => {
+            format!("{} blocks, {} heads × {}", v.num_layers, v.num_attention_heads, v.attention_head_dim)
+        }
+        None => "none".into(),
+    };
+    println!(
+        "  VL tokens: width C = {}; vlln (affine LayerNorm): {}; VL self-attention (once per chunk): {vl_sa}",
+        c.vl_width(),
+        if c.use_vlln { "yes" } else { "no" },
     );
     println!(
         "  DiT: {} blocks, {} heads × {} = D {}, hidden H = {}, cross-attention K/V width {}",
@@ -465,6 +495,26 @@ fn info(model: &Path) -> Result<()> {
         c.hidden_size,
         c.dit.cross_attention_dim
     );
+    let future = match c.num_future_tokens {
+        0 => String::new(),
+        f => format!(" + {f} future tokens"),
+    };
+    println!("  DiT sequence: state token{future} + {} action tokens = {}", c.action_horizon, c.seq_len());
+    for kind in [BlockKind::CrossAll, BlockKind::CrossNonImage, BlockKind::CrossImage] {
+        let blocks = c.blocks_of(kind);
+        if !blocks.is_empty() {
+            println!("  cross-attention to {}: blocks {blocks:?}", kind.describe());
+        }
+    }
+    match c.attend_text_every_n_blocks {
+        Some(n) => println!(
+            "  AlternateVLDiT (attend_text_every_n_blocks = {n}): observations need vl_attention_mask and image_mask [B, S]"
+        ),
+        None => println!("  observation masks: not used (vl_attention_mask is ignored, as upstream)"),
+    }
+    if c.mask_token {
+        println!("  mask_token: present (training-time state dropout; unused at inference)");
+    }
     println!("  self-attention blocks (perturbable by ACG): {:?}", spec.info.self_attention_blocks);
     println!("  default steps N = {}, time buckets = {}", c.num_inference_timesteps, c.num_timestep_buckets);
     let scale = spec.info.recommended_scale.unwrap_or(DEFAULT_SCALE);
@@ -482,13 +532,19 @@ fn info(model: &Path) -> Result<()> {
     Ok(())
 }
 
+/// The `--synthetic` models.
+const SYNTHETIC: &str = "n1-2b, n1.5-3b, n1.6-3b, n1.7 or tiny";
+
 /// The head config and embodiment count of a `--synthetic` model.
 fn synthetic_config(name: &str) -> Result<(HeadConfig, usize)> {
     match name {
         "n1-2b" => Ok((HeadConfig::n1_2b(), 32)),
+        "n1.5-3b" => Ok((HeadConfig::n1_5_3b(), 32)),
+        "n1.6-3b" => Ok((HeadConfig::n1_6_3b(), 32)),
+        "n1.7" | "n1.7-3b" => Ok((HeadConfig::n1_7_3b(), 32)),
         "tiny" => Ok((HeadConfig::tiny(), 4)),
         other => Err(Error::InvalidArgument(format!(
-            "unknown --synthetic model `{}` (expected n1-2b or tiny)",
+            "unknown --synthetic model `{}` (expected {SYNTHETIC})",
             escape(other)
         ))),
     }
@@ -496,7 +552,8 @@ fn synthetic_config(name: &str) -> Result<(HeadConfig, usize)> {
 
 /// `acg bench`'s sizes.
 struct BenchSize {
-    steps: usize,
+    /// `None`: the model's default.
+    steps: Option<usize>,
     vl_tokens: usize,
     batch: usize,
     reps: usize,
@@ -505,7 +562,7 @@ struct BenchSize {
 impl BenchSize {
     fn validate(&self) -> Result<()> {
         for (flag, v, max) in [
-            ("--steps", self.steps, MAX_STEPS),
+            ("--steps", self.steps.unwrap_or(1), MAX_STEPS),
             ("--vl-tokens", self.vl_tokens, MAX_BENCH_VL_TOKENS),
             ("--batch", self.batch, MAX_BATCH),
             ("--reps", self.reps, MAX_BENCH_REPS),
@@ -540,9 +597,10 @@ fn bench(
             (None, spec, Some(cfg))
         }
         (None, None) => {
-            return Err(Error::InvalidArgument("give --model DIR or --synthetic n1-2b|tiny".into()))
+            return Err(Error::InvalidArgument(format!("give --model DIR or --synthetic ({SYNTHETIC})")))
         }
     };
+    let steps = size.steps.unwrap_or(spec.info.default_steps);
     let gs = g.build("vanilla,acg,acg-sequential", &spec.info)?;
     let cfg =
         spec.config.gr00t().ok_or_else(|| Error::Unsupported("bench builds GR00T observations".into()))?;
@@ -569,10 +627,14 @@ fn bench(
     let mut obs = random_observation(cfg, spec.info.num_embodiments, size.batch, size.vl_tokens, 11);
     if with_uncond {
         let u = obs.vl_embeds.clone();
+        let masks = (obs.vl_attention_mask.clone(), obs.image_mask.clone());
         obs = obs.with_uncond(u, size.vl_tokens)?;
+        if let (Some(a), Some(i)) = masks {
+            obs = obs.with_mask("vl_attention_mask_uncond", a)?.with_mask("image_mask_uncond", i)?;
+        }
     }
     let opts_for =
-        |g: &Guidance| SampleOptions { steps: Some(size.steps), guidance: g.clone(), ..Default::default() };
+        |g: &Guidance| SampleOptions { steps: Some(steps), guidance: g.clone(), ..Default::default() };
     for g in &gs {
         check_request(&spec, &obs, &Noise::Seed(0), &opts_for(g))?;
     }
@@ -580,7 +642,9 @@ fn bench(
         match (&ck, &synthetic_cfg) {
             (Some(ck), _) => ck.load(),
             (None, Some(c)) => Ok(random_weights(c, spec.info.num_embodiments, 7)),
-            (None, None) => Err(Error::InvalidArgument("give --model DIR or --synthetic n1-2b|tiny".into())),
+            (None, None) => {
+                Err(Error::InvalidArgument(format!("give --model DIR or --synthetic ({SYNTHETIC})")))
+            }
         }
     };
     let label = model
@@ -588,7 +652,7 @@ fn bench(
         .unwrap_or_else(|| format!("synthetic {}", synthetic.unwrap_or("")));
     let (mut policy, note) = load(&mut source, &dev)?;
     print_note(note);
-    let (steps, batch, vl_tokens) = (size.steps, size.batch, size.vl_tokens);
+    let (batch, vl_tokens) = (size.batch, size.vl_tokens);
     if !json {
         println!(
             "model: {label}; device: {}; steps {steps}, batch {batch}, {vl_tokens} VL tokens; 1 warm-up + {} timed chunks",

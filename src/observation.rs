@@ -32,6 +32,10 @@ pub struct Observation {
     pub vl_attention_mask: Option<Vec<bool>>,
     /// Optional `image_mask` `[B, S]`: which VL tokens are image tokens (GR00T-N1.6/N1.7).
     pub image_mask: Option<Vec<bool>>,
+    /// Optional `vl_attention_mask_uncond` `[B, S']`: the mask of `vl_embeds_uncond` (CFG).
+    pub vl_attention_mask_uncond: Option<Vec<bool>>,
+    /// Optional `image_mask_uncond` `[B, S']`: the image tokens of `vl_embeds_uncond` (CFG).
+    pub image_mask_uncond: Option<Vec<bool>>,
 }
 
 impl Observation {
@@ -81,30 +85,69 @@ impl Observation {
             vl_uncond: None,
             vl_attention_mask: None,
             image_mask: None,
+            vl_attention_mask_uncond: None,
+            image_mask_uncond: None,
         })
     }
 
     /// Adds a `[B, S]` mask over the VL tokens: `vl_attention_mask` (true = a real token) or
-    /// `image_mask` (true = an image token).
+    /// `image_mask` (true = an image token); or a `[B, S']` one over the unconditional tokens
+    /// (`vl_attention_mask_uncond`, `image_mask_uncond`; add those tokens first).
     pub fn with_mask(mut self, name: &str, mask: Vec<bool>) -> Result<Self> {
-        if Some(mask.len()) != self.batch.checked_mul(self.vl_tokens) {
+        let uncond = name.ends_with("_uncond");
+        let (tokens, s) = match (uncond, &self.vl_uncond) {
+            (false, _) => (self.vl_tokens, "S"),
+            (true, Some((_, su))) => (*su, "S'"),
+            (true, None) => {
+                return Err(Error::Observation(format!(
+                    "{name} is given but there is no vl_embeds_uncond it could describe"
+                )))
+            }
+        };
+        if Some(mask.len()) != self.batch.checked_mul(tokens) {
             return Err(Error::Observation(format!(
-                "{name} holds {} values, expected [B = {}, S = {}]",
+                "{name} holds {} values, expected [B = {}, {s} = {tokens}]",
                 mask.len(),
                 self.batch,
-                self.vl_tokens
             )));
         }
         match name {
             "vl_attention_mask" => self.vl_attention_mask = Some(mask),
             "image_mask" => self.image_mask = Some(mask),
+            "vl_attention_mask_uncond" => self.vl_attention_mask_uncond = Some(mask),
+            "image_mask_uncond" => self.image_mask_uncond = Some(mask),
             other => return Err(Error::Observation(format!("internal: unknown mask `{other}`"))),
         }
         Ok(self)
     }
 
-    /// What needs no model: every value finite. (Shapes agree by construction.)
+    /// What needs no model: every value finite, and the masks' sizes (the constructors check them;
+    /// the fields are public).
     pub fn validate(&self) -> Result<()> {
+        let su = self.vl_uncond.as_ref().map(|u| u.1);
+        for (name, m, tokens) in [
+            ("vl_attention_mask", &self.vl_attention_mask, Some(self.vl_tokens)),
+            ("image_mask", &self.image_mask, Some(self.vl_tokens)),
+            ("vl_attention_mask_uncond", &self.vl_attention_mask_uncond, su),
+            ("image_mask_uncond", &self.image_mask_uncond, su),
+        ] {
+            let Some(m) = m else { continue };
+            match tokens {
+                Some(s) if Some(m.len()) == self.batch.checked_mul(s) => {}
+                Some(s) => {
+                    return Err(Error::Observation(format!(
+                        "{name} holds {} values, expected [B = {}, {s}]",
+                        m.len(),
+                        self.batch
+                    )))
+                }
+                None => {
+                    return Err(Error::Observation(format!(
+                        "{name} is given but there is no vl_embeds_uncond it could describe"
+                    )))
+                }
+            }
+        }
         let mut sets = vec![("vl_embeds", &self.vl_embeds), ("state", &self.state)];
         if let Some((u, _)) = &self.vl_uncond {
             sets.push(("vl_embeds_uncond", u));
@@ -132,10 +175,15 @@ impl Observation {
             )));
         }
         self.vl_uncond = Some((vl_uncond, tokens));
+        // Masks of replaced unconditional tokens no longer describe them.
+        self.vl_attention_mask_uncond = None;
+        self.image_mask_uncond = None;
         Ok(self)
     }
 
-    /// Reads `vl_embeds` [B, S, D], `state` [B, state_dim] and `embodiment_id` [B] (i64 or i32).
+    /// Reads `vl_embeds` [B, S, D], `state` [B, state_dim] and `embodiment_id` [B] (i64 or i32), and
+    /// the optional `vl_embeds_uncond` [B, S', D], `vl_attention_mask`, `image_mask` [B, S] and
+    /// `vl_attention_mask_uncond`, `image_mask_uncond` [B, S'] (bool, u8, i32 or i64; nonzero = true).
     pub fn from_file(path: &Path) -> Result<Self> {
         let bytes = crate::io::read_input(path)?;
         let st = parse(path, &bytes)?;
@@ -170,7 +218,16 @@ impl Observation {
         }
         for name in ["vl_attention_mask", "image_mask"] {
             if st.names().contains(&name) {
-                let m = bool_tensor(path, &st, name, [vs[0], vs[1]])?;
+                let m = bool_tensor(path, &st, name, [vs[0], vs[1]], "B, S of vl_embeds")?;
+                obs = obs.with_mask(name, m)?;
+            }
+        }
+        for name in ["vl_attention_mask_uncond", "image_mask_uncond"] {
+            if st.names().contains(&name) {
+                let Some((_, su)) = obs.vl_uncond else {
+                    return Err(Error::tensor(path, name, "is given but the file has no vl_embeds_uncond"));
+                };
+                let m = bool_tensor(path, &st, name, [vs[0], su], "B, S' of vl_embeds_uncond")?;
                 obs = obs.with_mask(name, m)?;
             }
         }
@@ -190,14 +247,15 @@ impl Observation {
         if let Some((u, s)) = &self.vl_uncond {
             ts.push(("vl_embeds_uncond", Dtype::F32, vec![self.batch, *s, self.vl_width], f32_bytes(u)));
         }
-        for (name, m) in [("vl_attention_mask", &self.vl_attention_mask), ("image_mask", &self.image_mask)] {
+        let su = self.vl_uncond.as_ref().map_or(0, |u| u.1);
+        for (name, m, s) in [
+            ("vl_attention_mask", &self.vl_attention_mask, self.vl_tokens),
+            ("image_mask", &self.image_mask, self.vl_tokens),
+            ("vl_attention_mask_uncond", &self.vl_attention_mask_uncond, su),
+            ("image_mask_uncond", &self.image_mask_uncond, su),
+        ] {
             if let Some(m) = m {
-                ts.push((
-                    name,
-                    Dtype::U8,
-                    vec![self.batch, self.vl_tokens],
-                    m.iter().map(|&b| b as u8).collect(),
-                ));
+                ts.push((name, Dtype::U8, vec![self.batch, s], m.iter().map(|&b| b as u8).collect()));
             }
         }
         write_tensors(path, ts)
@@ -286,14 +344,20 @@ fn int_tensor(path: &Path, st: &SafeTensors, name: &str) -> Result<Vec<i64>> {
     }
 }
 
-/// A `[B, S]` mask of bool, u8 or i64 (non-zero = true).
-fn bool_tensor(path: &Path, st: &SafeTensors, name: &str, shape: [usize; 2]) -> Result<Vec<bool>> {
+/// A `[B, S]` mask of bool, u8, i32 or i64 (non-zero = true).
+fn bool_tensor(
+    path: &Path,
+    st: &SafeTensors,
+    name: &str,
+    shape: [usize; 2],
+    dims: &str,
+) -> Result<Vec<bool>> {
     let v = st.tensor(name).map_err(|_| Error::tensor(path, name, "missing"))?;
     if v.shape() != shape {
         return Err(Error::tensor(
             path,
             name,
-            format!("expected shape {shape:?} (B, S of vl_embeds), found {:?}", v.shape()),
+            format!("expected shape {shape:?} ({dims}), found {:?}", v.shape()),
         ));
     }
     let b = v.data();

@@ -61,13 +61,23 @@ pub fn random_weights(cfg: &HeadConfig, e: usize, seed: u64) -> ModelWeights {
         {
             std *= 0.5;
         }
-        let data = uniform(seed.wrapping_add(i as u64 * 0x1000_0001), n, std);
+        if shape.len() == 1 && name.ends_with(".weight") {
+            // LayerNorm weights (vlln, the VL self-attention's norms): around 1, as trained ones are.
+            std = 0.1;
+        }
+        let mut data = uniform(seed.wrapping_add(i as u64 * 0x1000_0001), n, std);
+        if shape.len() == 1 && name.ends_with(".weight") {
+            data.iter_mut().for_each(|x| *x += 1.0);
+        }
         tensors.insert(name, HostTensor::f32(shape, data));
     }
     ModelWeights { config: ModelConfig::Gr00t(cfg.clone()), num_embodiments: e, tensors, recommended: None }
 }
 
 /// A random observation batch for `cfg` (standard normal VL tokens and state, embodiments 0, 1, …).
+/// For the heads that read masks (N1.6, N1.7), each item's tokens are laid out as a VLM prompt
+/// with one camera: 1/8 system/prompt tokens, then 2/3 image tokens, then the instruction; no
+/// padding (with fewer than 3 tokens an item lacks image or text tokens, which the model refuses).
 pub fn random_observation(
     cfg: &HeadConfig,
     e: usize,
@@ -75,9 +85,20 @@ pub fn random_observation(
     vl_tokens: usize,
     seed: u64,
 ) -> Observation {
-    let w = cfg.dit.cross_attention_dim;
+    let w = cfg.vl_width();
+    let sd = cfg.state_width();
     let vl = gaussian_noise(seed, batch * vl_tokens * w);
-    let state = gaussian_noise(seed ^ 0x5555, batch * cfg.max_state_dim);
+    let state = gaussian_noise(seed ^ 0x5555, batch * sd);
     let ids = (0..batch).map(|b| (b % e) as i64).collect();
-    Observation::new(vl, [batch, vl_tokens, w], state, cfg.max_state_dim, ids).expect("shapes built to agree")
+    let obs = Observation::new(vl, [batch, vl_tokens, w], state, sd, ids).expect("shapes built to agree");
+    if !cfg.uses_masks() {
+        return obs;
+    }
+    let first = (vl_tokens / 8).max(1).min(vl_tokens);
+    let images = (vl_tokens * 2 / 3).max(1).min(vl_tokens - first);
+    let item: Vec<bool> = (0..vl_tokens).map(|t| t >= first && t < first + images).collect();
+    let image = item.iter().copied().cycle().take(batch * vl_tokens).collect();
+    obs.with_mask("vl_attention_mask", vec![true; batch * vl_tokens])
+        .and_then(|o| o.with_mask("image_mask", image))
+        .expect("masks built to fit")
 }

@@ -14,10 +14,12 @@ use acg::synthetic::{random_observation, random_weights};
 use acg::{Guidance, GuidanceKind, HeadConfig, Noise, Policy, SampleOptions};
 use std::collections::HashMap;
 
-use common::{baseline_cases, cases, model_dir, prior_cases, rel_l2};
+use common::{baseline_cases, cases, model_dir, prior_cases, rel_l2, variant_cases, variant_fixtures};
 
 /// f32 on both sides, only summation order differs.
 const TOL: f64 = 1e-4;
+/// GR00T-N1.5/N1.6/N1.7 goldens on lavapipe (issue 8's bound; measured far below it).
+const TOL_VARIANTS: f64 = 1e-3;
 /// f16 weights against f32 ones.
 const TOL_F16: f64 = 1e-2;
 
@@ -249,12 +251,18 @@ fn elementwise_ops_match_cpu() {
 
 /// Every case of a fixture set on the GPU, against the CPU and against the PyTorch values.
 fn golden_on_gpu(all: Vec<common::Case>) {
-    let Some(g) = gpu() else { return };
+    golden_on_gpu_in(all, &model_dir, TOL);
+}
+
+/// Every case on the GPU against the CPU and PyTorch; `dir` maps a case's model to its folder.
+fn golden_on_gpu_in(all: Vec<common::Case>, dir: &dyn Fn(&str) -> std::path::PathBuf, tol: f64) -> f64 {
+    let Some(g) = gpu() else { return 0.0 };
     let mut g = Some(g);
     let mut gpu_policies: HashMap<String, Policy<GpuBackend>> = HashMap::new();
     let mut cpu_policies: HashMap<String, Policy> = HashMap::new();
+    let mut worst = 0f64;
     for case in all {
-        let dir = model_dir(&case.model);
+        let dir = dir(&case.model);
         let gp = gpu_policies.entry(case.model.clone()).or_insert_with(|| {
             let be = g.take().unwrap_or_else(|| gpu().expect("gpu"));
             Policy::new(be, acg::checkpoint::load_checkpoint(&dir).unwrap()).unwrap()
@@ -265,8 +273,105 @@ fn golden_on_gpu(all: Vec<common::Case>) {
         let cpu = cp.sample(&case.obs, &noise, &case.options()).unwrap();
         let (e_cpu, e_torch) = (rel_l2(&got.data, &cpu.data), rel_l2(&got.data, &case.expected));
         println!("{:<40} {:<15} vs cpu {e_cpu:.2e}  vs torch {e_torch:.2e}", case.name, case.guidance.kind);
-        assert!(e_cpu <= TOL, "{}: vs cpu {e_cpu:.3e}", case.name);
-        assert!(e_torch <= TOL, "{}: vs torch {e_torch:.3e}", case.name);
+        assert!(e_cpu <= tol, "{}: vs cpu {e_cpu:.3e}", case.name);
+        assert!(e_torch <= tol, "{}: vs torch {e_torch:.3e}", case.name);
+        worst = worst.max(e_cpu).max(e_torch);
+    }
+    worst
+}
+
+/// GR00T-N1.5/N1.6/N1.7: every golden case (f32, bf16 and LeRobot checkpoints; masks, CFG with its
+/// own masks, WNG with future tokens) on the GPU, against the CPU and the upstream PyTorch heads.
+#[test]
+fn every_variant_case_matches_cpu_and_pytorch() {
+    for v in ["n1_5", "n1_6", "n1_7"] {
+        let worst =
+            golden_on_gpu_in(variant_cases(v, "cases"), &|m| variant_fixtures(v).join(m), TOL_VARIANTS);
+        println!("{v}: worst rel L2 on the GPU {worst:.2e}");
+    }
+}
+
+/// Heads of every variant's structure at odd widths (C ≠ D, VL self-attention with other heads,
+/// future tokens, another alternation period, stacked state history), with padding masks and CFG's
+/// own masks: GPU against CPU.
+#[test]
+fn random_variant_heads_match_cpu() {
+    use acg::models::gr00t::{Variant, VlSelfAttentionConfig};
+    use GuidanceKind::*;
+    let base = odd_config();
+    let n1_5 = HeadConfig {
+        variant: Variant::N1_5,
+        num_future_tokens: 3,
+        use_vlln: true,
+        vl_self_attention: Some(VlSelfAttentionConfig {
+            num_layers: 2,
+            num_attention_heads: 5,
+            attention_head_dim: 6,
+        }),
+        ..base.clone()
+    };
+    let n1_6 = HeadConfig {
+        variant: Variant::N1_6,
+        use_vlln: true,
+        attend_text_every_n_blocks: Some(3),
+        mask_token: true,
+        dit: acg::models::gr00t::DitConfig { num_layers: 14, ..base.dit.clone() },
+        ..base.clone()
+    };
+    let n1_7 = HeadConfig {
+        variant: Variant::N1_7,
+        state_history_length: 2,
+        vl_self_attention: Some(VlSelfAttentionConfig {
+            num_layers: 1,
+            num_attention_heads: 2,
+            attention_head_dim: 15,
+        }),
+        ..n1_6.clone()
+    };
+    let n1_7 = HeadConfig { mask_token: false, attend_text_every_n_blocks: Some(2), ..n1_7 };
+    let Some(_) = gpu() else { return };
+    for cfg in [n1_5, n1_6, n1_7] {
+        cfg.validate().unwrap();
+        let e = 2;
+        let mut gp = Policy::new(gpu().unwrap(), random_weights(&cfg, e, 5)).unwrap();
+        let mut cp = Policy::new(CpuBackend::new(), random_weights(&cfg, e, 5)).unwrap();
+        let blocks = cfg.default_acg_blocks();
+        let runs: [(GuidanceKind, f32, usize, usize); 5] = [
+            (Vanilla, 1.0, 1, 9),
+            (Acg, 3.0, 3, 13),
+            (Incoherent, 1.0, 2, 13),
+            (Cfg, 2.0, 2, 11),
+            (Wng, 2.0, 2, 9),
+        ];
+        for (i, (kind, scale, batch, s)) in runs.into_iter().enumerate() {
+            let mut obs = random_observation(&cfg, e, batch, s, 30 + i as u64);
+            if cfg.uses_masks() {
+                // Pad the first item's last two tokens (text tokens of the synthetic layout).
+                let m = obs.vl_attention_mask.as_mut().unwrap();
+                m[s - 2..s].fill(false);
+            }
+            if kind == Cfg {
+                let su = 5;
+                let u = random_observation(&cfg, e, batch, su, 99);
+                let (ua, ui) = (u.vl_attention_mask.clone(), u.image_mask.clone());
+                obs = obs.with_uncond(u.vl_embeds, su).unwrap();
+                if let (Some(a), Some(im)) = (ua, ui) {
+                    obs = obs.with_mask("vl_attention_mask_uncond", a).unwrap();
+                    obs = obs.with_mask("image_mask_uncond", im).unwrap();
+                }
+            }
+            let opts = SampleOptions {
+                steps: Some(3),
+                guidance: Guidance { kind, sigma: 0.5, ..Guidance::acg(scale, blocks.clone()) },
+                ..Default::default()
+            };
+            let noise = Noise::Seed(3 + i as u64);
+            let got = gp.sample(&obs, &noise, &opts).unwrap();
+            let want = cp.sample(&obs, &noise, &opts).unwrap();
+            let err = rel_l2(&got.data, &want.data);
+            println!("{} {kind:<12} B={batch} S={s}: rel L2 {err:.2e}", cfg.variant_name());
+            assert!(err <= TOL, "{} {kind}: rel L2 {err:.3e}", cfg.variant_name());
+        }
     }
 }
 

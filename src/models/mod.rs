@@ -183,18 +183,36 @@ impl ModelConfig {
         gr00t::config::HeadConfig::from_json(root).map(ModelConfig::Gr00t)
     }
 
+    /// Recognises the family from the `config.json` at `config_path` (already parsed as `root`),
+    /// following references to other files the layout makes (LeRobot's GR00T policies take their
+    /// head config from `base_model_path`). Errors name the file they concern.
+    pub fn from_config_file(root: &serde_json::Value, config_path: &Path) -> Result<Self> {
+        gr00t::config::HeadConfig::from_config_file(root, config_path).map(ModelConfig::Gr00t)
+    }
+
     /// Whether a tensor (full name) belongs to the part of the checkpoint this engine runs.
     pub fn wants(&self, full_name: &str) -> bool {
         match self {
-            ModelConfig::Gr00t(_) => full_name.starts_with(gr00t::TENSOR_PREFIX),
+            ModelConfig::Gr00t(c) => full_name.starts_with(c.tensor_layout.prefix()),
         }
     }
 
     /// Validates the indexed tensors against the config; returns E and the full names to read, each
-    /// with the family's short name.
-    pub(crate) fn validate(&self, files: &TensorFiles) -> Result<(usize, Vec<(String, String)>)> {
+    /// with the family's short name. Sizes the config leaves to the tensors (a released base model's
+    /// resized widths) are settled here.
+    pub(crate) fn validate(&mut self, files: &TensorFiles) -> Result<(usize, Vec<(String, String)>)> {
         match self {
             ModelConfig::Gr00t(c) => gr00t::weights::validate(c, files),
+        }
+    }
+
+    /// Config files besides the checkpoint's own `config.json` that the config was read from.
+    pub fn other_config_files(&self) -> Vec<std::path::PathBuf> {
+        match self {
+            ModelConfig::Gr00t(c) => match &c.base_model {
+                Some(gr00t::BaseModel::Folder(p)) => vec![p.clone()],
+                _ => Vec::new(),
+            },
         }
     }
 

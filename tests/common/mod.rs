@@ -60,11 +60,41 @@ pub fn prior_cases() -> Vec<Case> {
     load_cases("prior")
 }
 
+/// The folder of a GR00T variant's fixtures (`n1_5`, `n1_6`, `n1_7`).
+pub fn variant_fixtures(v: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("tests/fixtures/gr00t_{v}"))
+}
+
+/// A GR00T variant's golden cases (`cases`) or edge cases (`edge`); their `model` is a folder of
+/// [`variant_fixtures`].
+pub fn variant_cases(v: &str, stem: &str) -> Vec<Case> {
+    load_cases_in(&variant_fixtures(v), stem)
+}
+
+/// A `[B, S]` mask stored as bool, u8, i32 or i64 (nonzero = true).
+fn mask(st: &SafeTensors, name: &str) -> Vec<bool> {
+    let v = st.tensor(name).unwrap_or_else(|_| panic!("fixture tensor {name}"));
+    let b = v.data();
+    match v.dtype() {
+        safetensors::Dtype::BOOL | safetensors::Dtype::U8 => b.iter().map(|&x| x != 0).collect(),
+        safetensors::Dtype::I32 => {
+            b.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap()) != 0).collect()
+        }
+        safetensors::Dtype::I64 => {
+            b.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap()) != 0).collect()
+        }
+        other => panic!("{name}: mask dtype {other:?}"),
+    }
+}
+
 fn load_cases(stem: &str) -> Vec<Case> {
+    load_cases_in(&fixtures(), stem)
+}
+
+fn load_cases_in(dir: &Path, stem: &str) -> Vec<Case> {
     let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixtures().join(format!("{stem}.json"))).unwrap())
-            .unwrap();
-    let bytes = std::fs::read(fixtures().join(format!("{stem}.safetensors"))).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.join(format!("{stem}.json"))).unwrap()).unwrap();
+    let bytes = std::fs::read(dir.join(format!("{stem}.safetensors"))).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
     meta.as_array()
         .unwrap()
@@ -85,6 +115,13 @@ fn load_cases(stem: &str) -> Vec<Case> {
             if st.names().contains(&format!("{name}.vl_embeds_uncond").as_str()) {
                 let (u, us) = f32s(&st, &format!("{name}.vl_embeds_uncond"));
                 obs = obs.with_uncond(u, us[1]).unwrap();
+            }
+            // Masks (the GR00T-N1.5/N1.6/N1.7 cases), in whatever integer dtype the case stores.
+            for m in ["vl_attention_mask", "image_mask", "vl_attention_mask_uncond", "image_mask_uncond"] {
+                let key = format!("{name}.{m}");
+                if st.names().contains(&key.as_str()) {
+                    obs = obs.with_mask(m, mask(&st, &key)).unwrap();
+                }
             }
             let wng_noise = st
                 .names()

@@ -1,6 +1,13 @@
 //! The GR00T action head written once against [`Backend`]: weight upload, the per-schedule tables,
 //! the per-chunk precompute and one velocity evaluation for a set of guidance streams.
 //!
+//! Every variant runs this one forward pass; the config's switches add its pieces: N1.5/N1.6/N1.7's
+//! affine `vlln` and N1.5/N1.7's VL self-attention (per chunk, on the VL tokens), N1.5's future
+//! tokens (between the state and the action tokens), C-wide cross-attention K/V, and the
+//! AlternateVLDiT's key masks (per chunk: `image_mask & vl_attention_mask` for the image blocks,
+//! `!image_mask & vl_attention_mask` for the others). CFG's unconditional tokens get the same
+//! per-chunk work with their own masks.
+//!
 //! Rows of every activation are `[stream][batch item][token]`. A velocity evaluation for the streams
 //! `[coherent, incoherent]` runs the blocks before the first perturbed block on the coherent rows only,
 //! then copies the residual stream into the incoherent rows (the fork) and runs every later block on
@@ -8,9 +15,10 @@
 
 use std::collections::HashMap;
 
-use super::config::HeadConfig;
+use super::config::{BlockKind, HeadConfig};
 use crate::backend::{
-    Activation, AttnSpec, Backend, BiasRows, Epilogue, Linear, Modulation, RowGroup, Tensor, WeightLayout,
+    Activation, AttnSpec, Backend, BiasRows, Epilogue, Linear, Modulation, Norm, NormKind, NormScale,
+    RowGroup, TableRow, Tensor, WeightLayout,
 };
 use crate::error::{Error, Result};
 use crate::filter::gaussian_filter_matrix;
@@ -21,11 +29,13 @@ use crate::observation::Observation;
 const BLOCK_LN_EPS: f32 = 1e-5;
 /// LayerNorm epsilon of the DiT output (`norm_out`).
 const OUT_LN_EPS: f32 = 1e-6;
+/// LayerNorm epsilon of `vlln` and of the VL self-attention blocks (torch's `nn.LayerNorm` default).
+const VL_LN_EPS: f32 = 1e-5;
 /// Width of diffusers' `Timesteps` projection that feeds the timestep embedder.
 const TIMESTEP_CHANNELS: usize = 256;
 
 struct Block {
-    cross: bool,
+    kind: BlockKind,
     norm1: Linear,
     q: Linear,
     k: Linear,
@@ -53,6 +63,36 @@ struct Weights {
     proj1: Linear,
     proj2: Linear,
     pos: Option<Tensor>,
+    /// `vlln` (weight, bias), each `[1, C]`.
+    vlln: Option<(Tensor, Tensor)>,
+    vl_blocks: Vec<VlBlock>,
+    /// N1.5's future tokens `[F, D]`.
+    future: Option<Tensor>,
+}
+
+/// One VL self-attention block (diffusers' `BasicTransformerBlock` with affine LayerNorms, no time
+/// conditioning, GELU-tanh FF of width 4C).
+struct VlBlock {
+    /// LayerNorm (weight, bias) before the attention and before the FF, each `[1, C]`.
+    norm1: (Tensor, Tensor),
+    norm3: (Tensor, Tensor),
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    ff1: Linear,
+    ff2: Linear,
+}
+
+/// An affine LayerNorm from (weight, bias) tensors.
+fn affine_ln(wb: (Tensor, Tensor)) -> Norm {
+    Norm {
+        kind: NormKind::Layer,
+        eps: VL_LN_EPS,
+        scale: NormScale::Weight(TableRow::of(wb.0)),
+        bias: Some(TableRow::of(wb.1)),
+        modulation: None,
+    }
 }
 
 /// Everything that depends only on the step count N: per-step timestep tables on the backend.
@@ -66,17 +106,41 @@ pub struct Tables {
     tau: Tensor,
 }
 
+/// One set of VL tokens (the observation's, or CFG's unconditional ones) and what a chunk derives
+/// from them, shared by every step and every stream that reads them.
+struct VlSet {
+    /// S, tokens per item.
+    tokens: usize,
+    /// `[batch·S, C]`: the raw backbone features as uploaded (kept, so that the reference schedule
+    /// can recompute the rest).
+    raw: Tensor,
+    /// `[batch·S, C]`: after vlln and the VL self-attention (`raw` itself when the head has neither).
+    feat: Tensor,
+    /// Cross-attention (K, V) per block (None for self-attention blocks).
+    kv: Vec<Option<(Tensor, Tensor)>>,
+    /// AlternateVLDiT key masks `[batch, S]` (1 = attended): (non-image blocks, image blocks).
+    masks: Option<(Tensor, Tensor)>,
+}
+
+/// Scratch of the VL self-attention, for `rows` = batch·max(S, S') tokens.
+struct VlScratch {
+    nrm: Tensor,
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    att: Tensor,
+    ff: Tensor,
+}
+
 /// Buffers for one (batch, VL tokens, unconditional VL tokens) shape, allocated once and reused.
 struct Workspace {
-    vl: Tensor,
-    /// CFG's unconditional VL tokens and their K/V per cross block (absent when S' = 0).
-    vl_uncond: Option<Tensor>,
-    kv_uncond: Vec<Option<(Tensor, Tensor)>>,
+    vl: VlSet,
+    /// CFG's unconditional tokens (absent when S' = 0).
+    vl_uncond: Option<VlSet>,
+    vl_scratch: Option<VlScratch>,
     state: Tensor,
     state_hidden: Tensor,
     state_tok: Tensor,
-    /// Cross-attention (K, V) per block (None for self-attention blocks).
-    kv: Vec<Option<(Tensor, Tensor)>>,
     enc1: Tensor,
     enc2: Tensor,
     h: Tensor,
@@ -196,7 +260,7 @@ impl Model {
         for i in 0..cfg.dit.num_layers {
             let p = format!("model.transformer_blocks.{i}");
             blocks.push(Block {
-                cross: cfg.is_cross_block(i),
+                kind: cfg.block_kind(i),
                 norm1: linear(be, &mut hw, &format!("{p}.norm1.linear"))?,
                 q: linear(be, &mut hw, &format!("{p}.attn1.to_q"))?,
                 k: linear(be, &mut hw, &format!("{p}.attn1.to_k"))?,
@@ -207,14 +271,50 @@ impl Model {
             });
         }
         let (act2_actions, act2_tau) = split_w2(be, &mut hw, d)?;
-        let pos = if cfg.add_pos_embed {
-            let p = hw.take("position_embedding.weight")?;
-            let t = be.tensor(p.shape[0], p.shape[1])?;
-            be.write(t, &p.into_f32())?;
-            Some(t)
-        } else {
-            None
+        // Small tensors the ops read as rows (position and future tokens, LayerNorm parameters).
+        let rows = |be: &mut B, hw: &mut ModelWeights, name: &str, width: usize| -> Result<Tensor> {
+            let p = hw.take(name)?;
+            let v = p.into_f32();
+            let t = be.tensor(v.len() / width, width)?;
+            be.write(t, &v)?;
+            Ok(t)
         };
+        let pos = match cfg.add_pos_embed {
+            true => Some(rows(be, &mut hw, "position_embedding.weight", d)?),
+            false => None,
+        };
+        let c = cfg.vl_width();
+        let vlln = match cfg.use_vlln {
+            true => Some((rows(be, &mut hw, "vlln.weight", c)?, rows(be, &mut hw, "vlln.bias", c)?)),
+            false => None,
+        };
+        let future = match cfg.num_future_tokens {
+            0 => None,
+            _ => Some(rows(be, &mut hw, "future_tokens.weight", d)?),
+        };
+        let mut vl_blocks = Vec::new();
+        for j in 0..cfg.vl_self_attention.as_ref().map_or(0, |v| v.num_layers) {
+            let p = format!("vl_self_attention.transformer_blocks.{j}");
+            let ln = |be: &mut B, hw: &mut ModelWeights, n: &str| -> Result<(Tensor, Tensor)> {
+                Ok((rows(be, hw, &format!("{p}.{n}.weight"), c)?, rows(be, hw, &format!("{p}.{n}.bias"), c)?))
+            };
+            let norm1 = ln(be, &mut hw, "norm1")?;
+            let norm3 = ln(be, &mut hw, "norm3")?;
+            vl_blocks.push(VlBlock {
+                norm1,
+                norm3,
+                q: linear(be, &mut hw, &format!("{p}.attn1.to_q"))?,
+                k: linear(be, &mut hw, &format!("{p}.attn1.to_k"))?,
+                v: linear(be, &mut hw, &format!("{p}.attn1.to_v"))?,
+                out: linear(be, &mut hw, &format!("{p}.attn1.to_out.0"))?,
+                ff1: linear(be, &mut hw, &format!("{p}.ff.net.0.proj"))?,
+                ff2: linear(be, &mut hw, &format!("{p}.ff.net.2"))?,
+            });
+        }
+        // N1.6's mask token only replaces dropped states in training: validated, never uploaded.
+        if cfg.mask_token {
+            hw.take("mask_token")?;
+        }
         let w = Weights {
             state1: cat_linear(be, &mut hw, "state_encoder.layer1")?,
             state2: cat_linear(be, &mut hw, "state_encoder.layer2")?,
@@ -230,6 +330,9 @@ impl Model {
             proj1: linear(be, &mut hw, "model.proj_out_1")?,
             proj2: linear(be, &mut hw, "model.proj_out_2")?,
             pos,
+            vlln,
+            vl_blocks,
+            future,
         };
         Ok(Model {
             config: cfg,
@@ -295,15 +398,24 @@ impl Model {
     /// f32 values of the workspace for (batch, S, S'), with room for two streams.
     fn workspace_values(&self, (batch, s, su): ShapeKey) -> usize {
         let cfg = &self.config;
-        let (d, h, t, l) = (cfg.d(), cfg.hidden_size, cfg.action_horizon, cfg.seq_len());
-        let cross = self.w.blocks.iter().filter(|b| b.cross).count();
+        let (d, h, t, l, c) = (cfg.d(), cfg.hidden_size, cfg.action_horizon, cfg.seq_len(), cfg.vl_width());
+        let cross = self.w.blocks.iter().filter(|b| b.kind.is_cross()).count();
         let rows = 2 * batch * l;
-        batch * (s + su) * cfg.dit.cross_attention_dim
-            + 2 * cross * batch * (s + su) * d
-            + batch * (cfg.max_state_dim + h + d)
+        let preprocess = self.w.vlln.is_some() || !self.w.vl_blocks.is_empty();
+        let vl_rows = batch * (s + su);
+        let mut v = vl_rows * c * if preprocess { 2 } else { 1 }
+            + 2 * cross * vl_rows * d
+            + batch * (cfg.state_width() + h + d)
             + 2 * batch * t * d
             + rows * 10 * d
-            + 4 * batch * t * h
+            + 4 * batch * t * h;
+        if !self.w.vl_blocks.is_empty() {
+            v += batch * s.max(su) * 9 * c;
+        }
+        if cfg.uses_masks() {
+            v += 2 * vl_rows;
+        }
+        v
     }
 
     fn ensure_workspace<B: Backend>(&mut self, be: &mut B, key: ShapeKey) -> Result<()> {
@@ -312,30 +424,48 @@ impl Model {
         }
         let (batch, s, su) = key;
         let cfg = &self.config;
-        let (d, h, t, l) = (cfg.d(), cfg.hidden_size, cfg.action_horizon, cfg.seq_len());
-        let dc = cfg.dit.cross_attention_dim;
+        let (d, h, t, l, c) = (cfg.d(), cfg.hidden_size, cfg.action_horizon, cfg.seq_len(), cfg.vl_width());
         // Room for two streams: every guidance of this engine evaluates at most two at once.
         let rows = MAX_STREAMS * batch * l;
-        let kv_cache = |be: &mut B, tokens: usize| -> Result<Vec<Option<(Tensor, Tensor)>>> {
+        let preprocess = self.w.vlln.is_some() || !self.w.vl_blocks.is_empty();
+        let vl_set = |be: &mut B, tokens: usize| -> Result<VlSet> {
+            let raw = be.tensor(batch * tokens, c)?;
+            let feat = if preprocess { be.tensor(batch * tokens, c)? } else { raw };
             let mut kv = Vec::with_capacity(self.w.blocks.len());
             for blk in &self.w.blocks {
-                kv.push(match blk.cross && tokens > 0 {
+                kv.push(match blk.kind.is_cross() {
                     true => Some((be.tensor(batch * tokens, d)?, be.tensor(batch * tokens, d)?)),
                     false => None,
                 });
             }
-            Ok(kv)
+            let masks = match cfg.uses_masks() {
+                true => Some((be.tensor(batch, tokens)?, be.tensor(batch, tokens)?)),
+                false => None,
+            };
+            Ok(VlSet { tokens, raw, feat, kv, masks })
         };
-        let kv = kv_cache(be, s)?;
-        let kv_uncond = kv_cache(be, su)?;
+        let vl = vl_set(be, s)?;
+        let vl_uncond = if su > 0 { Some(vl_set(be, su)?) } else { None };
+        let vl_scratch = if self.w.vl_blocks.is_empty() {
+            None
+        } else {
+            let r = batch * s.max(su);
+            Some(VlScratch {
+                nrm: be.tensor(r, c)?,
+                q: be.tensor(r, c)?,
+                k: be.tensor(r, c)?,
+                v: be.tensor(r, c)?,
+                att: be.tensor(r, c)?,
+                ff: be.tensor(r, 4 * c)?,
+            })
+        };
         let ws = Workspace {
-            vl: be.tensor(batch * s, dc)?,
-            vl_uncond: if su > 0 { Some(be.tensor(batch * su, dc)?) } else { None },
-            kv_uncond,
-            state: be.tensor(batch, cfg.max_state_dim)?,
+            vl,
+            vl_uncond,
+            vl_scratch,
+            state: be.tensor(batch, cfg.state_width())?,
             state_hidden: be.tensor(batch, h)?,
             state_tok: be.tensor(batch, d)?,
-            kv,
             enc1: be.tensor(batch * t, d)?,
             enc2: be.tensor(batch * t, d)?,
             h: be.tensor(rows, d)?,
@@ -390,7 +520,7 @@ impl Model {
         deferred: bool,
     ) -> Result<()> {
         let cfg = &self.config;
-        let (sd, dc) = (cfg.max_state_dim, cfg.dit.cross_attention_dim);
+        let (sd, dc) = (cfg.state_width(), cfg.vl_width());
         let l = cfg.seq_len();
         let key = shape_key(obs, batch, plan);
         let item = |b: usize| b % obs.batch;
@@ -422,12 +552,14 @@ impl Model {
         };
         let ws = &self.workspaces[&key];
         if batch == obs.batch {
-            be.write(ws.vl, &obs.vl_embeds)?;
+            be.write(ws.vl.raw, &obs.vl_embeds)?;
         } else {
-            be.write(ws.vl, &repeat(&obs.vl_embeds, obs.vl_tokens))?;
+            be.write(ws.vl.raw, &repeat(&obs.vl_embeds, obs.vl_tokens))?;
         }
-        if let (Some(dst), Some((data, s)), true) = (ws.vl_uncond, &obs.vl_uncond, plan.uncond) {
-            be.write(dst, &repeat(data, *s))?;
+        write_masks(be, &ws.vl, batch, obs.batch, &obs.vl_attention_mask, &obs.image_mask)?;
+        if let (Some(set), Some((data, s)), true) = (&ws.vl_uncond, &obs.vl_uncond, plan.uncond) {
+            be.write(set.raw, &repeat(data, *s))?;
+            write_masks(be, set, batch, obs.batch, &obs.vl_attention_mask_uncond, &obs.image_mask_uncond)?;
         }
         be.write(ws.state, &state)?;
         self.chunk = Some(Chunk { key, steps, embodiment, noise, smooth_l });
@@ -452,11 +584,13 @@ impl Model {
         })
     }
 
-    /// The per-chunk work: the state token and the cross-attention K/V of every cross block.
+    /// The per-chunk work: the state token, the VL tokens' vlln and self-attention, and the
+    /// cross-attention K/V of every cross block (the key masks were written with the inputs).
     pub fn refresh_conditioning<B: Backend>(&mut self, be: &mut B) -> Result<()> {
         let plan = EvalPlan::default();
         let pass = self.pass(&plan)?;
         pass.state_token(be);
+        pass.vl_features(be);
         pass.cross_kv(be);
         Ok(())
     }
@@ -483,6 +617,35 @@ impl Model {
         self.pass(plan)?.velocity(be, step, x, streams, out, slot);
         Ok(())
     }
+}
+
+/// Uploads a VL set's key masks, batch row b from observation item `b % items`: the non-image
+/// blocks attend to `!image & real`, the image blocks to `image & real` (AlternateVLDiT).
+fn write_masks<B: Backend>(
+    be: &mut B,
+    set: &VlSet,
+    batch: usize,
+    items: usize,
+    real: &Option<Vec<bool>>,
+    image: &Option<Vec<bool>>,
+) -> Result<()> {
+    let Some((non_image_t, image_t)) = set.masks else { return Ok(()) };
+    let (Some(real), Some(image)) = (real, image) else {
+        return Err(Error::Observation("internal: masks missing after the observation checks".into()));
+    };
+    let s = set.tokens;
+    let mut non_img = vec![0f32; batch * s];
+    let mut img = vec![0f32; batch * s];
+    for b in 0..batch {
+        let src = (b % items) * s;
+        for t in 0..s {
+            let (r, i) = (real[src + t], image[src + t]);
+            non_img[b * s + t] = (r && !i) as u8 as f32;
+            img[b * s + t] = (r && i) as u8 as f32;
+        }
+    }
+    be.write(non_image_t, &non_img)?;
+    be.write(image_t, &img)
 }
 
 /// Streams one evaluation holds side by side (ACG's coherent + incoherent, CFG's two, WNG's two).
@@ -516,12 +679,6 @@ impl Pass<'_> {
     fn batch(&self) -> usize {
         self.chunk.key.0
     }
-    fn vl_tokens(&self) -> usize {
-        self.chunk.key.1
-    }
-    fn uncond_tokens(&self) -> usize {
-        self.chunk.key.2
-    }
 
     fn per_item(&self, rows: usize, x_stride: usize, out_stride: usize, out_offset: usize) -> Vec<RowGroup> {
         (0..self.batch())
@@ -541,19 +698,60 @@ impl Pass<'_> {
         be.linear(self.ws.state_hidden, &self.w.state2, &g, Epilogue::NONE, self.ws.state_tok);
     }
 
-    /// Cross-attention K/V of the VL tokens (and CFG's unconditional ones) for every cross block.
+    /// The VL sets this chunk uses: the observation's and, for CFG, the unconditional ones.
+    fn vl_sets(&self) -> impl Iterator<Item = &VlSet> {
+        std::iter::once(&self.ws.vl).chain(self.ws.vl_uncond.as_ref())
+    }
+
+    /// vlln and the VL self-attention of every VL set (N1.5/N1.7; N1.6 has vlln only, N1 neither):
+    /// `feat = SA(vlln(raw))`, each item's tokens attending to all of that item's tokens, padding
+    /// included (upstream passes no mask to these blocks).
+    fn vl_features<B: Backend>(&self, be: &mut B) {
+        let w = self.w;
+        if w.vlln.is_none() && w.vl_blocks.is_empty() {
+            return;
+        }
+        let bsz = self.batch();
+        for set in self.vl_sets() {
+            let rows = bsz * set.tokens;
+            match w.vlln {
+                Some(wb) => be.norm(set.raw, rows, &affine_ln(wb), set.feat),
+                None => be.copy_rows(set.raw, 0, set.feat, 0, rows),
+            }
+            let Some(sc) = &self.ws.vl_scratch else { continue };
+            let Some(sa) = &self.cfg.vl_self_attention else { continue };
+            let all = RowGroup::all(rows);
+            let spec = AttnSpec::new(
+                bsz,
+                set.tokens,
+                bsz,
+                set.tokens,
+                sa.num_attention_heads,
+                sa.attention_head_dim,
+            );
+            for blk in &w.vl_blocks {
+                be.norm(set.feat, rows, &affine_ln(blk.norm1), sc.nrm);
+                be.linear(sc.nrm, &blk.q, &all, Epilogue::NONE, sc.q);
+                be.linear(sc.nrm, &blk.k, &all, Epilogue::NONE, sc.k);
+                be.linear(sc.nrm, &blk.v, &all, Epilogue::NONE, sc.v);
+                be.attention(sc.q, sc.k, sc.v, sc.att, &spec);
+                be.linear(sc.att, &blk.out, &all, Epilogue::RESIDUAL, set.feat);
+                be.norm(set.feat, rows, &affine_ln(blk.norm3), sc.nrm);
+                be.linear(sc.nrm, &blk.ff1, &all, Epilogue::act(Activation::GeluTanh), sc.ff);
+                be.linear(sc.ff, &blk.ff2, &all, Epilogue::RESIDUAL, set.feat);
+            }
+        }
+    }
+
+    /// Cross-attention K/V of the VL features (and CFG's unconditional ones) for every cross block:
+    /// one K/V over all S tokens per block; the AlternateVLDiT's blocks differ only by key mask.
     fn cross_kv<B: Backend>(&self, be: &mut B) {
-        let sets = [
-            (Some(self.ws.vl), &self.ws.kv, self.vl_tokens()),
-            (self.ws.vl_uncond, &self.ws.kv_uncond, self.uncond_tokens()),
-        ];
-        for (vl, kvs, tokens) in sets {
-            let Some(vl) = vl else { continue };
-            let all = RowGroup::all(self.batch() * tokens);
-            for (blk, kv) in self.w.blocks.iter().zip(kvs) {
+        for set in self.vl_sets() {
+            let all = RowGroup::all(self.batch() * set.tokens);
+            for (blk, kv) in self.w.blocks.iter().zip(&set.kv) {
                 if let Some((k, v)) = kv {
-                    be.linear(vl, &blk.k, &all, Epilogue::NONE, *k);
-                    be.linear(vl, &blk.v, &all, Epilogue::NONE, *v);
+                    be.linear(set.feat, &blk.k, &all, Epilogue::NONE, *k);
+                    be.linear(set.feat, &blk.v, &all, Epilogue::NONE, *v);
                 }
             }
         }
@@ -591,6 +789,9 @@ impl Pass<'_> {
         be.add_bias_act(ws.enc2, tabs.tau, &tau_rows, Activation::Silu);
         for b in 0..bsz {
             be.copy_rows(ws.state_tok, b, ws.h, b * l, 1);
+            if let Some(future) = w.future {
+                be.copy_rows(future, 0, ws.h, b * l + 1, cfg.num_future_tokens);
+            }
             if let Some(pos) = w.pos {
                 be.copy_rows(pos, 0, ws.h, b * l + prefix, t);
             }
@@ -627,7 +828,7 @@ impl Pass<'_> {
             }
             let m = Modulation { table: tabs.ada[i], row: step, scale_col: 0, shift_col: d };
             be.layer_norm(ws.h, rows, BLOCK_LN_EPS, Some(m), ws.nrm);
-            if blk.cross {
+            if blk.kind.is_cross() {
                 be.linear(ws.nrm, &blk.q, &all, Epilogue::NONE, ws.q);
                 // Runs of streams reading the same K/V: conditional ones, then CFG's unconditional.
                 let mut s0 = 0;
@@ -635,15 +836,20 @@ impl Pass<'_> {
                     let uncond = streams[s0] == Stream::Uncond;
                     let run =
                         streams[s0..active].iter().take_while(|r| (**r == Stream::Uncond) == uncond).count();
-                    let (kv, kv_len) = if uncond {
-                        (ws.kv_uncond[i], self.uncond_tokens())
-                    } else {
-                        (ws.kv[i], self.vl_tokens())
+                    let set = match uncond {
+                        true => ws.vl_uncond.as_ref().expect("CFG's unconditional tokens were uploaded"),
+                        false => &ws.vl,
                     };
-                    let (k, v) = kv.expect("cross block has a K/V cache");
+                    let (k, v) = set.kv[i].expect("cross block has a K/V cache");
+                    let key_mask = match (blk.kind, set.masks) {
+                        (BlockKind::CrossNonImage, Some((m, _))) => Some(m),
+                        (BlockKind::CrossImage, Some((_, m))) => Some(m),
+                        _ => None,
+                    };
                     let spec = AttnSpec {
                         q_row0: s0 * seq_rows,
-                        ..AttnSpec::new(run * bsz, l, bsz, kv_len, heads, head_dim)
+                        key_mask,
+                        ..AttnSpec::new(run * bsz, l, bsz, set.tokens, heads, head_dim)
                     };
                     be.attention(ws.q, k, v, ws.att, &spec);
                     s0 += run;

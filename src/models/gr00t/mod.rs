@@ -1,16 +1,18 @@
-//! The GR00T family's flow-matching action head (GR00T-N1 today; N1.5, N1.6 and N1.7 are variants
-//! of the same forward pass, distinguished by [`HeadConfig`]).
+//! The GR00T family's flow-matching action heads: GR00T-N1, N1.5, N1.6 and N1.7 as variants of one
+//! forward pass, distinguished by the switches of [`HeadConfig`] (VL LayerNorm, VL self-attention,
+//! future tokens, cross-attention width, AlternateVLDiT key masks).
 //!
-//! - [`config`]: `config.json`'s `action_head_cfg` → [`HeadConfig`].
+//! - [`config`]: the checkpoint layouts' `config.json` → [`HeadConfig`].
 //! - [`weights`]: the tensors a config implies, and their validation against a checkpoint.
-//! - [`forward`]: the network written once against [`Backend`], with the per-chunk precompute and
-//!   the shared-prefix fork of the guidance streams.
+//! - [`forward`]: the network written once against [`Backend`], with the per-chunk precompute (VL
+//!   LayerNorm and self-attention, cross K/V, key masks) and the shared-prefix fork of the guidance
+//!   streams.
 
 pub mod config;
 pub(crate) mod forward;
 pub mod weights;
 
-pub use config::{DitConfig, HeadConfig, VlPreprocess};
+pub use config::{BaseModel, BlockKind, DitConfig, HeadConfig, TensorLayout, Variant, VlSelfAttentionConfig};
 pub use weights::expected_tensors;
 
 use crate::backend::{Backend, Tensor};
@@ -20,12 +22,15 @@ use crate::models::{
 };
 use crate::observation::Observation;
 
-/// ACG's default perturbed blocks for a GR00T head: the 4th–6th self-attention blocks of GR00T-N1's 16
-/// (the ACG paper's choice).
+/// ACG's default perturbed blocks for a 16-layer GR00T head: the 4th–6th of its 8 self-attention
+/// blocks (the ACG paper's choice). Other depths scale it ([`HeadConfig::default_acg_blocks`]:
+/// 15, 19, 23 for the 32-layer N1.6/N1.7).
 pub const DEFAULT_ACG_BLOCKS: [usize; 3] = [7, 9, 11];
 
-/// Every action-head tensor of a GR00T checkpoint starts with this; the rest is the backbone.
+/// Every action-head tensor of an Isaac-GR00T checkpoint starts with this; the rest is the backbone.
 pub const TENSOR_PREFIX: &str = "action_head.";
+/// The same in LeRobot's saved policies (the policy keeps the GR00T model in `_groot_model`).
+pub const LEROBOT_TENSOR_PREFIX: &str = "_groot_model.action_head.";
 
 /// The sampler's view of a GR00T head.
 pub fn model_info(c: &HeadConfig, num_embodiments: usize, recommended: Option<&Recommendation>) -> ModelInfo {
@@ -36,9 +41,7 @@ pub fn model_info(c: &HeadConfig, num_embodiments: usize, recommended: Option<&R
         default_steps: c.num_inference_timesteps,
         num_blocks: c.dit.num_layers,
         self_attention_blocks: (0..c.dit.num_layers).filter(|&i| !c.is_cross_block(i)).collect(),
-        default_acg_blocks: recommended
-            .map(|r| r.blocks.clone())
-            .unwrap_or_else(|| DEFAULT_ACG_BLOCKS.to_vec()),
+        default_acg_blocks: recommended.map(|r| r.blocks.clone()).unwrap_or_else(|| c.default_acg_blocks()),
         recommended_scale: recommended.map(|r| r.scale),
         block_tokens: c.seq_len(),
         block_width: c.d(),
@@ -48,19 +51,43 @@ pub fn model_info(c: &HeadConfig, num_embodiments: usize, recommended: Option<&R
 }
 
 /// Checks an observation's GR00T inputs against the head.
+///
+/// Masks: the AlternateVLDiT heads (N1.6, N1.7) require `vl_attention_mask` and `image_mask` (and,
+/// with `vl_embeds_uncond`, their `_uncond` twins), and refuse masks that leave an item without a
+/// key in some cross blocks (torch 2.10 gives those rows a zero attention output, older torch NaN;
+/// a real observation always has image and text tokens). N1 and N1.5 ignore masks, as their
+/// upstream `get_action` does: every VL token, padding included, is attended to.
 pub fn check_observation(cfg: &HeadConfig, info: &ModelInfo, obs: &Observation) -> Result<()> {
     let e = info.num_embodiments;
     let err = |m: String| Error::Observation(m);
-    if obs.vl_width != cfg.dit.cross_attention_dim {
+    let variant = cfg.variant_name();
+    if obs.vl_width != cfg.vl_width() {
+        let what = match cfg.use_vlln {
+            false => "the width of its cross-attention K/V inputs",
+            true => "backbone_embedding_dim: the raw backbone features, before vlln",
+        };
         return Err(err(format!(
-            "vl_embeds width is {}, the model's cross-attention expects {}",
-            obs.vl_width, cfg.dit.cross_attention_dim
+            "vl_embeds width is {}, the {variant} head expects {} ({what})",
+            obs.vl_width,
+            cfg.vl_width()
         )));
     }
-    if obs.state_dim > cfg.max_state_dim {
+    if cfg.state_history_length > 1 && obs.state_dim != cfg.state_width() {
+        return Err(err(format!(
+            "state has {} dims, but the {variant} head stacks {} control steps of max_state_dim {}: give the \
+             flattened [state_history_length × max_state_dim] = {} values (each step zero-padded to {})",
+            obs.state_dim,
+            cfg.state_history_length,
+            cfg.max_state_dim,
+            cfg.state_width(),
+            cfg.max_state_dim
+        )));
+    }
+    if obs.state_dim > cfg.state_width() {
         return Err(err(format!(
             "state has {} dims, wider than the model's max_state_dim {}",
-            obs.state_dim, cfg.max_state_dim
+            obs.state_dim,
+            cfg.state_width()
         )));
     }
     for (b, &id) in obs.embodiment_id.iter().enumerate() {
@@ -69,6 +96,47 @@ pub fn check_observation(cfg: &HeadConfig, info: &ModelInfo, obs: &Observation) 
                 "embodiment_id[{b}] = {id} is out of range: the model has {e} embodiments (0..{})",
                 e - 1
             )));
+        }
+    }
+    if !cfg.uses_masks() {
+        return Ok(());
+    }
+    let mut sets = vec![("", obs.vl_tokens, &obs.vl_attention_mask, &obs.image_mask)];
+    if let Some((_, su)) = &obs.vl_uncond {
+        sets.push(("_uncond", *su, &obs.vl_attention_mask_uncond, &obs.image_mask_uncond));
+    }
+    for (suffix, tokens, att, img) in sets {
+        let (att, img) = match (att, img) {
+            (Some(a), Some(i)) => (a, i),
+            (a, _) => {
+                let missing = if a.is_none() { "vl_attention_mask" } else { "image_mask" };
+                let of = if suffix.is_empty() { "vl_embeds" } else { "vl_embeds_uncond" };
+                return Err(err(format!(
+                    "the {variant} head needs `{missing}{suffix}` [B, S{}] (bool, u8 or i64; 1 = {}) for {of}: its \
+                     cross-attention blocks alternate between the image tokens (`image_mask & vl_attention_mask`) \
+                     and the other tokens (`!image_mask & vl_attention_mask`)",
+                    if suffix.is_empty() { "" } else { "'" },
+                    if missing == "image_mask" { "an image token" } else { "a real token, 0 = padding" },
+                )));
+            }
+        };
+        for b in 0..obs.batch {
+            let row = b * tokens..(b + 1) * tokens;
+            let (a, i) = (&att[row.clone()], &img[row]);
+            let image = a.iter().zip(i).filter(|(a, i)| **a && **i).count();
+            let other = a.iter().zip(i).filter(|(a, i)| **a && !**i).count();
+            for (kind, n, what) in
+                [(BlockKind::CrossImage, image, "image"), (BlockKind::CrossNonImage, other, "non-image")]
+            {
+                let blocks = cfg.blocks_of(kind);
+                if n == 0 && !blocks.is_empty() {
+                    return Err(err(format!(
+                        "item {b} of vl_embeds{suffix} has no {what} token that vl_attention_mask{suffix} keeps \
+                         (image_mask{suffix} & vl_attention_mask{suffix}): the {variant} head's {what} \
+                         cross-attention blocks {blocks:?} would attend to no key"
+                    )));
+                }
+            }
         }
     }
     Ok(())
