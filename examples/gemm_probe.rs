@@ -2,8 +2,11 @@
 //! engine's linear-layer shapes: `y[m, n] = x[m, k] · W[n, k]ᵀ`.
 //!
 //! ```text
-//! cargo run --release --example gemm_probe [reps] [--cold]
+//! cargo run --release --example gemm_probe [reps] [--cold] [--m 17,34]
 //! ```
+//!
+//! `--m` lists the row counts (default 17, 34: GR00T-N1's one and two streams; GR00T-N1.5/N1.6/N1.7
+//! run 49/51/41 rows per stream).
 //!
 //! Each configuration is timed `reps` times (default 30), one call per
 //! sample, the two implementations interleaved call by call so that
@@ -58,7 +61,11 @@ fn sorted(mut v: Vec<f64>) -> Vec<f64> {
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let cold = args.iter().any(|a| a == "--cold");
-    let reps: usize = args.iter().find_map(|a| a.parse().ok()).unwrap_or(30);
+    let reps: usize = args.iter().filter(|a| !a.contains(',')).find_map(|a| a.parse().ok()).unwrap_or(30);
+    let ms: Vec<usize> = match args.iter().position(|a| a == "--m") {
+        Some(i) => args[i + 1].split(',').map(|m| m.parse().expect("--m takes row counts")).collect(),
+        None => vec![17, 34],
+    };
     let shapes = [(1536usize, 1536usize), (1536, 3072), (1536, 6144), (6144, 1536)];
     println!(
         "threads: {}, {reps} samples per cell, median (best); weights {}",
@@ -75,7 +82,7 @@ fn main() {
             .map(|c| (0..n * k).map(|i| (((i + c) % 97) as f32 - 48.0) * 0.001).collect())
             .collect();
         let mut per_m = Vec::new();
-        for &m in &[17usize, 34] {
+        for &m in &ms {
             let x: Vec<f32> = (0..m * k).map(|i| ((i % 13) as f32 - 6.0) * 0.01).collect();
             let mut y_ref = vec![0f32; m * n];
             let mut y = vec![0f32; m * n];
@@ -110,10 +117,14 @@ fn main() {
             );
             per_m.push((mg, mx));
         }
-        println!(
-            "                m=34 / m=17 time:  gemm {:.2}x           matmul_xwt {:.2}x",
-            per_m[1].0 / per_m[0].0,
-            per_m[1].1 / per_m[0].1
-        );
+        if per_m.len() == 2 {
+            println!(
+                "                m={} / m={} time:  gemm {:.2}x           matmul_xwt {:.2}x",
+                ms[1],
+                ms[0],
+                per_m[1].0 / per_m[0].0,
+                per_m[1].1 / per_m[0].1
+            );
+        }
     }
 }

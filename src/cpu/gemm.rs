@@ -40,15 +40,20 @@
 //!
 //! AVX2 + FMA, and CPUs with neither, use the plain dot-product tiling
 //! (8 lanes), which is simpler and good enough there.  Large `m` (above
-//! `SKINNY_M_MAX`) is a compute-bound GEMM and goes to the `gemm` crate.
+//! `SKINNY_M_MAX` = 128) is a compute-bound GEMM and goes to the `gemm` crate.
 
 use std::cell::RefCell;
 
 use rayon::prelude::*;
 
 /// Up to this many rows of `x` the skinny kernels are used; above it the
-/// `gemm` crate's packed GEMM takes over.
-const SKINNY_M_MAX: usize = 64;
+/// `gemm` crate's packed GEMM takes over.  128 covers two guidance streams of
+/// the real-size GR00T-N1.5/N1.6/N1.7 heads (2 × 49 / 51 / 41 rows) and their
+/// ~100-token per-chunk products: measured with `examples/gemm_probe --cold
+/// --m 41,82,102` on the 2-core AVX-512 VM (k, n of the DiT's linears), the
+/// skinny kernel is 1.3–2.0× faster than the crate at m = 82 and 1.1–1.5× at
+/// m = 102, and ACG on a real-size N1.7 head went from 2.05× to 1.61× vanilla.
+const SKINNY_M_MAX: usize = 128;
 
 /// Below this many multiply-adds (~40 µs on one AVX-512 core) a call stays on
 /// the calling thread: waking the pool and putting it back to sleep costs tens
