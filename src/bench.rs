@@ -43,6 +43,35 @@ pub fn time_chunks(
     Ok(Timing { p50_ms: percentile(&ms, 50.0), p95_ms: percentile(&ms, 95.0), reps })
 }
 
+/// Times `reps` rounds of one chunk per configuration, the configurations interleaved within each
+/// round (after one untimed warm-up chunk each), so that a shared machine's drifting load hits every
+/// configuration alike and their ratios stay meaningful.
+pub fn time_interleaved(
+    policy: &mut AnyPolicy,
+    obs: &Observation,
+    opts: &[SampleOptions],
+    reps: usize,
+) -> Result<Vec<Timing>> {
+    for (i, o) in opts.iter().enumerate() {
+        policy.sample(obs, &Noise::Seed(i as u64), o)?;
+    }
+    let mut ms = vec![Vec::with_capacity(reps); opts.len()];
+    for r in 0..reps {
+        for (o, m) in opts.iter().zip(&mut ms) {
+            let t = Instant::now();
+            policy.sample(obs, &Noise::Seed(1000 + r as u64), o)?;
+            m.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    Ok(ms
+        .into_iter()
+        .map(|mut m| {
+            m.sort_by(|a, b| a.total_cmp(b));
+            Timing { p50_ms: percentile(&m, 50.0), p95_ms: percentile(&m, 95.0), reps }
+        })
+        .collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::percentile;

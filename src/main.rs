@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
-use acg::bench::time_chunks;
+use acg::bench::time_interleaved;
 use acg::checkpoint::{expected_tensors, Checkpoint};
 use acg::device::{AnyPolicy, DeviceChoice};
 use acg::error::escape;
@@ -655,7 +655,7 @@ fn bench(
     let (batch, vl_tokens) = (size.batch, size.vl_tokens);
     if !json {
         println!(
-            "model: {label}; device: {}; steps {steps}, batch {batch}, {vl_tokens} VL tokens; 1 warm-up + {} timed chunks",
+            "model: {label}; device: {}; steps {steps}, batch {batch}, {vl_tokens} VL tokens; 1 warm-up + {} timed chunks each, interleaved",
             policy.device_name(),
             size.reps
         );
@@ -664,18 +664,17 @@ fn bench(
         }
         println!("{:<16} {:>12} {:>12} {:>10}", "guidance", "p50 ms", "p95 ms", "÷ vanilla");
     }
-    let mut vanilla_p50 = None;
-    for g in &gs {
-        let t = time_chunks(&mut policy, &obs, &opts_for(g), 1, size.reps)?;
-        if g.kind == GuidanceKind::Vanilla {
-            vanilla_p50 = Some(t.p50_ms);
-        }
+    let opts: Vec<SampleOptions> = gs.iter().map(opts_for).collect();
+    let timings = time_interleaved(&mut policy, &obs, &opts, size.reps)?;
+    let vanilla_p50 =
+        gs.iter().zip(&timings).find(|(g, _)| g.kind == GuidanceKind::Vanilla).map(|(_, t)| t.p50_ms);
+    for (g, t) in gs.iter().zip(&timings) {
         if json {
             println!(
                 "{}",
                 serde_json::json!({"guidance": g.kind.name(), "device": policy.device_name(), "steps": steps,
                     "batch": batch, "vl_tokens": vl_tokens, "scale": g.scale, "blocks": g.blocks,
-                    "p50_ms": t.p50_ms, "p95_ms": t.p95_ms})
+                    "p50_ms": t.p50_ms, "p95_ms": t.p95_ms, "variant": spec.info.variant})
             );
         } else {
             let ratio = vanilla_p50.map(|v| format!("{:.2}×", t.p50_ms / v)).unwrap_or_else(|| "-".into());

@@ -687,3 +687,93 @@ fn recommended_settings_are_every_commands_default() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(stdout(&o).contains("acg s=2.5 [5]"), "{}", stdout(&o));
 }
+
+/// GR00T-N1.5/N1.6/N1.7 through the CLI: `info` names the variant and its pieces; `sample` reads an
+/// OBS file with masks (and `_uncond` masks for cfg), on the Isaac-GR00T and LeRobot layouts, and
+/// matches the upstream head; a missing mask is one clear line.
+#[test]
+fn variants_through_the_cli() {
+    let info = |dir: &Path| {
+        let o = acg(&["info", "--model", s(dir)]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    let t = info(&common::variant_fixtures("n1_5").join("lerobot"));
+    for p in [
+        "GR00T-N1.5",
+        "LeRobot saved policy",
+        "_groot_model.action_head.",
+        "4 future tokens",
+        "2 blocks, 2 heads × 10",
+    ] {
+        assert!(t.contains(p), "info lacks `{p}`:\n{t}");
+    }
+    let t = info(&common::variant_fixtures("n1_7").join("f32"));
+    for p in [
+        "GR00T-N1.7",
+        "non-image tokens: blocks [0, 4, 8]",
+        "image tokens: blocks [2, 6, 10]",
+        "need vl_attention_mask and image_mask",
+        "blocks [5, 7] (the engine's defaults)",
+    ] {
+        assert!(t.contains(p), "info lacks `{p}`:\n{t}");
+    }
+    assert!(info(&common::variant_fixtures("n1_6").join("bf16")).contains("mask_token: present"));
+
+    let tmp = tempfile::tempdir().unwrap();
+    for (v, case, model, extra) in [
+        ("n1_6", "masked_acg", "f32", vec![]),
+        ("n1_7", "cfg_s2", "f32", vec!["--guidance", "cfg", "--scale", "2"]),
+        ("n1_7", "lerobot_acg", "lerobot", vec![]),
+        ("n1_5", "bf16_vanilla", "bf16", vec!["--guidance", "vanilla"]),
+    ] {
+        let c = common::variant_cases(v, "cases").into_iter().find(|c| c.name == case).unwrap();
+        let obs = tmp.path().join(format!("{v}_{case}_obs.safetensors"));
+        let noise = tmp.path().join(format!("{v}_{case}_noise.safetensors"));
+        let out = tmp.path().join(format!("{v}_{case}_out.safetensors"));
+        c.obs.save(&obs).unwrap();
+        let b = c.obs.batch;
+        let shape = {
+            let info = acg::checkpoint::Checkpoint::open(&common::variant_fixtures(v).join(model))
+                .unwrap()
+                .spec()
+                .info;
+            vec![b, info.horizon, info.action_dim]
+        };
+        acg::observation::write_f32(&noise, "noise", &shape, &c.noise).unwrap();
+        let dir = common::variant_fixtures(v).join(model);
+        let mut args = vec![
+            "sample",
+            "--model",
+            s(&dir),
+            "--input",
+            s(&obs),
+            "--noise",
+            s(&noise),
+            "--out",
+            s(&out),
+            "--device",
+            "cpu",
+        ];
+        args.extend(extra.iter().copied());
+        let o = acg(&args);
+        assert!(o.status.success(), "{v} {case}: {}", String::from_utf8_lossy(&o.stderr));
+        let (got, got_shape) = read_actions(&out);
+        assert_eq!(got_shape, shape);
+        let err = rel_l2(&got, &c.expected);
+        assert!(err <= 1e-4, "{v} {case}: rel L2 {err:.3e}");
+    }
+    // An N1.6 observation without image_mask.
+    let c = common::variant_cases("n1_6", "cases").into_iter().find(|c| c.name == "vanilla").unwrap();
+    let mut o = c.obs.clone();
+    o.image_mask = None;
+    let obs = tmp.path().join("nomask.safetensors");
+    o.save(&obs).unwrap();
+    let out = tmp.path().join("nomask_out.safetensors");
+    let dir = common::variant_fixtures("n1_6").join("f32");
+    assert_one_line_error(
+        &acg_quick(&["sample", "--model", s(&dir), "--input", s(&obs), "--out", s(&out), "--device", "cpu"]),
+        &["GR00T-N1.6", "`image_mask`"],
+    );
+    assert!(!out.exists());
+}
