@@ -290,3 +290,20 @@ fn check_signature(cfg: &HeadConfig, files: &TensorFiles, source: &str) -> Resul
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The released heads' parameter counts, as the upstream modules count them (spec §7,
+    /// `tools/bench_torch_variants.py --count-only`): the synthetic benchmark heads have those shapes.
+    #[test]
+    fn released_heads_have_upstreams_parameter_counts() {
+        let count = |c: &HeadConfig| -> usize {
+            expected_tensors(c, 32).iter().map(|(_, s)| s.iter().product::<usize>()).sum()
+        };
+        assert_eq!(count(&HeadConfig::n1_5_3b()), 1_068_806_144);
+        assert_eq!(count(&HeadConfig::n1_6_3b()), 1_418_625_536);
+        assert_eq!(count(&HeadConfig::n1_7_3b()), 1_620_515_968);
+    }
+}
