@@ -84,7 +84,7 @@ pub fn random_observation(
     batch: usize,
     vl_tokens: usize,
     seed: u64,
-) -> Observation {
+) -> Observation<'static> {
     let w = cfg.vl_width();
     let sd = cfg.state_width();
     let vl = gaussian_noise(seed, batch * vl_tokens * w);

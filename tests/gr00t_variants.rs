@@ -127,20 +127,30 @@ fn configs_match_the_fixture_meta() {
     }
 }
 
-/// Upstream N1.5 passes no mask anywhere: a padding mask is accepted and ignored (edge case
-/// `mask_ignored`, whose expected actions are plain vanilla's).
+/// Upstream N1.5 passes no mask anywhere, so padding is attended to. A mask that marks padding is
+/// refused (edge case `mask_ignored`, whose upstream result is plain vanilla's: the mask would be
+/// silently dropped), as for N1; an all-ones mask changes nothing and is accepted; an image mask is
+/// refused.
 #[test]
-fn n1_5_ignores_masks_as_upstream() {
+fn n1_5_refuses_masks_it_cannot_apply() {
     let edge = variant_cases("n1_5", "edge");
     let case = edge.iter().find(|c| c.name == "mask_ignored").expect("edge case");
     assert!(case.obs.vl_attention_mask.as_ref().unwrap().contains(&false), "the edge case pads");
     let mut p = Policy::load(&variant_fixtures("n1_5").join(&case.model)).unwrap();
-    let got = p.sample(&case.obs, &Noise::Given(case.noise.clone()), &case.options()).unwrap();
+    let noise = Noise::Given(case.noise.clone());
+    let e = p.sample(&case.obs, &noise, &case.options()).unwrap_err().to_string();
+    assert!(e.contains("vl_attention_mask marks token") && e.contains("GR00T-N1.5"), "{e}");
+    let mut ones = case.obs.clone();
+    ones.vl_attention_mask = Some(vec![true; ones.batch * ones.vl_tokens]);
+    let got = p.sample(&ones, &noise, &case.options()).unwrap();
     assert!(rel_l2(&got.data, &case.expected) <= TOL);
     let mut plain = case.obs.clone();
     plain.vl_attention_mask = None;
-    let without = p.sample(&plain, &Noise::Given(case.noise.clone()), &case.options()).unwrap();
-    assert_eq!(got.data, without.data, "the mask changed N1.5's actions");
+    assert_eq!(p.sample(&plain, &noise, &case.options()).unwrap().data, got.data);
+    let mut img = plain.clone();
+    img.image_mask = Some(vec![false; img.batch * img.vl_tokens]);
+    let e = p.sample(&img, &noise, &case.options()).unwrap_err().to_string();
+    assert!(e.contains("image_mask is read by the GR00T-N1.6/N1.7"), "{e}");
 }
 
 /// An item without image tokens would leave the image cross-attention blocks without a key (torch
@@ -177,7 +187,7 @@ fn a_mask_leaving_no_key_is_refused() {
 }
 
 /// An observation for `v`'s heads from a golden case.
-fn case_obs(v: &str, name: &str) -> (Observation, Vec<f32>) {
+fn case_obs(v: &str, name: &str) -> (Observation<'static>, Vec<f32>) {
     let c = variant_cases(v, "cases").into_iter().find(|c| c.name == name).unwrap();
     (c.obs, c.noise)
 }

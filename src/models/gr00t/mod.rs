@@ -55,8 +55,9 @@ pub fn model_info(c: &HeadConfig, num_embodiments: usize, recommended: Option<&R
 /// Masks: the AlternateVLDiT heads (N1.6, N1.7) require `vl_attention_mask` and `image_mask` (and,
 /// with `vl_embeds_uncond`, their `_uncond` twins), and refuse masks that leave an item without a
 /// key in some cross blocks (torch 2.10 gives those rows a zero attention output, older torch NaN;
-/// a real observation always has image and text tokens). N1 and N1.5 ignore masks, as their
-/// upstream `get_action` does: every VL token, padding included, is attended to.
+/// a real observation always has image and text tokens). N1 and N1.5 attend to every VL token,
+/// padding included, as their upstream `get_action` does, so they refuse a mask that marks padding
+/// (and any image mask) instead of dropping it silently.
 pub fn check_observation(cfg: &HeadConfig, info: &ModelInfo, obs: &Observation) -> Result<()> {
     let e = info.num_embodiments;
     let err = |m: String| Error::Observation(m);
@@ -99,6 +100,34 @@ pub fn check_observation(cfg: &HeadConfig, info: &ModelInfo, obs: &Observation) 
         }
     }
     if !cfg.uses_masks() {
+        // A mask this head cannot apply is refused rather than dropped: the actions would silently
+        // depend on padding tokens the caller meant to hide (upstream ignores the mask; an all-ones
+        // mask, which changes nothing, is accepted).
+        for (name, m, tokens) in [
+            ("vl_attention_mask", &obs.vl_attention_mask, obs.vl_tokens),
+            (
+                "vl_attention_mask_uncond",
+                &obs.vl_attention_mask_uncond,
+                obs.vl_uncond.as_ref().map_or(1, |u| u.1),
+            ),
+        ] {
+            if let Some(i) = m.as_ref().and_then(|m| m.iter().position(|&real| !real)) {
+                return Err(err(format!(
+                    "{name} marks token {} of item {} as padding, but {variant} heads attend to every VL \
+                     token (as the upstream get_action does): drop the padding tokens or pass no mask",
+                    i % tokens,
+                    i / tokens,
+                )));
+            }
+        }
+        for (name, m) in [("image_mask", &obs.image_mask), ("image_mask_uncond", &obs.image_mask_uncond)] {
+            if m.is_some() {
+                return Err(err(format!(
+                    "{name} is read by the GR00T-N1.6/N1.7 AlternateVLDiT heads only; this is a {variant} head: \
+                     pass no {name}"
+                )));
+            }
+        }
         return Ok(());
     }
     let mut sets = vec![("", obs.vl_tokens, &obs.vl_attention_mask, &obs.image_mask)];
