@@ -20,7 +20,9 @@ attention processor (`IdentityAttnProcessor`) set on those blocks for a plain se
 full forward pass, like the ACG paper's reference code:
     v_ACG = s * v - (s - 1) * v_IC.
 
-Everything is computed in float32 (16-bit checkpoints are upcast on load).
+Everything is computed in float32 (16-bit checkpoints are upcast on load). A head cast with
+`.to(torch.bfloat16)` runs in that dtype throughout (tools/bench_torch.py --dtype bf16): the
+sampler casts its inputs to the parameters' dtype, which is float32 for every fixture.
 """
 
 from __future__ import annotations
@@ -350,7 +352,11 @@ class Gr00tActionHead(nn.Module):
             raise ValueError(f"state_dim {sd} > max_state_dim {self.cfg.max_state_dim}")
         if sd < self.cfg.max_state_dim:
             state = F.pad(state, (0, self.cfg.max_state_dim - sd))
-        return state.float()
+        return state.to(self.param_dtype())
+
+    def param_dtype(self) -> torch.dtype:
+        """float32 unless the head was cast (the bf16 benchmark)."""
+        return next(self.parameters()).dtype
 
     def encode_state(self, state: torch.Tensor, embodiment_id: torch.Tensor) -> torch.Tensor:
         return self.state_encoder(self.pad_state(state), embodiment_id)  # [B, 1, D]
@@ -391,11 +397,11 @@ class Gr00tActionHead(nn.Module):
         if guidance != "vanilla":
             blocks = check_acg_blocks(self.model, blocks)
         num_steps = int(steps or self.cfg.num_inference_timesteps)
-        vl_embeds = vl_embeds.float()
+        vl_embeds = vl_embeds.to(self.param_dtype())
         embodiment_id = embodiment_id.long()
         B = vl_embeds.shape[0]
         state_features = self.encode_state(state, embodiment_id)
-        actions = noise.float().clone()
+        actions = noise.to(self.param_dtype()).clone()
         dt = 1.0 / num_steps
         for i in range(num_steps):
             t_cont = i / float(num_steps)

@@ -3,6 +3,7 @@
 //! Weights are stored `[count, out, in]` (category-specific ones are transposed at upload) so that a
 //! single small-M kernel, `y = x·Wᵀ`, streams every weight row once for all rows of the batch.
 
+pub mod bf16;
 pub mod gemm;
 mod ops;
 
