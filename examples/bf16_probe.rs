@@ -4,6 +4,7 @@
 //!
 //! ```text
 //! cargo run --release --example bf16_probe [reps] [--warm] [--cold-mb MB] [--floor GBPS]
+//!     [--only amx,avx512,...] [--shapes 1536x1536,6144x1536,...]
 //! ```
 //!
 //! Each cell is timed `reps` times (default 20), one call per sample, all implementations
@@ -45,10 +46,15 @@ fn main() {
     let reps: usize = args
         .iter()
         .enumerate()
-        .filter(|(i, _)| *i == 0 || !args[i - 1].starts_with("--"))
+        .filter(|(i, a)| !a.starts_with("--") && (*i == 0 || !args[i - 1].starts_with("--")))
         .find_map(|(_, a)| a.parse().ok())
         .unwrap_or(20);
-    let kernels: Vec<Kernel> = Kernel::ALL.into_iter().filter(|k| k.available()).collect();
+    let list = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
+    let only = list("--only");
+    let kernels: Vec<Kernel> = Kernel::ALL
+        .into_iter()
+        .filter(|k| k.available() && only.as_ref().is_none_or(|o| o.split(',').any(|n| n == k.name())))
+        .collect();
     for k in Kernel::ALL.iter().filter(|k| !k.available()) {
         println!("kernel {} not available on this machine: skipped", k.name());
     }
@@ -62,7 +68,16 @@ fn main() {
         }
     );
 
-    let shapes = [(1536usize, 1536usize), (1536, 3072), (1536, 6144), (6144, 1536)];
+    let shapes: Vec<(usize, usize)> = match list("--shapes") {
+        Some(s) => s
+            .split(',')
+            .map(|kn| {
+                let (k, n) = kn.split_once('x').expect("--shapes KxN,...");
+                (k.parse().expect("K"), n.parse().expect("N"))
+            })
+            .collect(),
+        None => vec![(1536, 1536), (1536, 3072), (1536, 6144), (6144, 1536)],
+    };
     for &(k, n) in &shapes {
         let w32: Vec<f32> = (0..n * k).map(|i| ((i % 97) as f32 - 48.0) * 0.001).collect();
         let copies = |bytes: usize| if warm { 1 } else { ((cold_mb * 1e6) as usize).div_ceil(bytes).max(2) };

@@ -4,7 +4,7 @@ use std::str::FromStr;
 
 use crate::backend::Backend;
 use crate::checkpoint::Checkpoint;
-use crate::cpu::CpuBackend;
+use crate::cpu::{CpuBackend, CpuOptions};
 use crate::error::{Error, Result};
 use crate::gpu::{GpuBackend, GpuOptions};
 use crate::models::{ModelInfo, ModelSpec, ModelWeights};
@@ -56,8 +56,18 @@ impl AnyPolicy {
         choice: DeviceChoice,
         gpu: &GpuOptions,
     ) -> Result<(Self, Option<String>)> {
+        AnyPolicy::open_with(dir, choice, gpu, &CpuOptions::default())
+    }
+
+    /// [`AnyPolicy::open`] with CPU backend options (e.g. bf16 weights).
+    pub fn open_with(
+        dir: &std::path::Path,
+        choice: DeviceChoice,
+        gpu: &GpuOptions,
+        cpu: &CpuOptions,
+    ) -> Result<(Self, Option<String>)> {
         let ck = Checkpoint::open(dir)?;
-        AnyPolicy::new(&mut || ck.load(), choice, gpu)
+        AnyPolicy::new_with(&mut || ck.load(), choice, gpu, cpu)
     }
 
     /// Loads the weights `source` gives onto the chosen device. With `Auto`, a GPU that cannot be
@@ -69,8 +79,18 @@ impl AnyPolicy {
         choice: DeviceChoice,
         gpu: &GpuOptions,
     ) -> Result<(Self, Option<String>)> {
+        AnyPolicy::new_with(source, choice, gpu, &CpuOptions::default())
+    }
+
+    /// [`AnyPolicy::new`] with CPU backend options, used when the CPU is chosen (or fallen back to).
+    pub fn new_with(
+        source: &mut dyn FnMut() -> Result<ModelWeights>,
+        choice: DeviceChoice,
+        gpu: &GpuOptions,
+        cpu_opts: &CpuOptions,
+    ) -> Result<(Self, Option<String>)> {
         let cpu = |source: &mut dyn FnMut() -> Result<ModelWeights>| -> Result<Self> {
-            Ok(AnyPolicy::Cpu(Policy::new(CpuBackend::new(), source()?)?))
+            Ok(AnyPolicy::Cpu(Policy::new(CpuBackend::with_options(cpu_opts)?, source()?)?))
         };
         match choice {
             DeviceChoice::Cpu => Ok((cpu(source)?, None)),
@@ -101,6 +121,14 @@ impl AnyPolicy {
 
     pub fn device_name(&self) -> String {
         dispatch!(self, p => p.backend().device_name())
+    }
+
+    /// The weight precision in use (`f32`, `bf16` on the CPU, `f16` on a GPU).
+    pub fn precision(&self) -> String {
+        match self {
+            AnyPolicy::Cpu(p) => p.backend().precision().to_string(),
+            AnyPolicy::Gpu(p) => p.backend().precision().to_string(),
+        }
     }
 
     /// The adapter line of a GPU policy (name, backend, driver, features), None on the CPU.

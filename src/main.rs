@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 
 use acg::bench::time_chunks;
 use acg::checkpoint::Checkpoint;
+use acg::cpu::{CpuOptions, CpuPrecision};
 use acg::device::{AnyPolicy, DeviceChoice};
 use acg::gpu::{GpuBackend, GpuOptions, Precision};
 use acg::guidance::{parse_blocks, DEFAULT_BLOCKS, DEFAULT_ENSEMBLE, DEFAULT_SCALE, DEFAULT_SIGMA};
@@ -72,7 +73,7 @@ enum Cmd {
         g: GuidanceArgs,
         #[arg(long, default_value = "auto")]
         device: String,
-        /// Weight storage on the GPU: f32, or f16 (needs SHADER_F16; f32 accumulation).
+        /// Weight storage: f32; f16 on the GPU (needs SHADER_F16); bf16 on the CPU. f32 accumulation.
         #[arg(long, default_value = "f32")]
         precision: String,
         /// Control period in seconds for the printed metrics (1 = per control step).
@@ -93,7 +94,7 @@ enum Cmd {
         synthetic: Option<String>,
         #[arg(long, default_value = "cpu")]
         device: String,
-        /// Weight storage on the GPU: f32, or f16 (needs SHADER_F16; f32 accumulation).
+        /// Weight storage: f32; f16 on the GPU (needs SHADER_F16); bf16 on the CPU. f32 accumulation.
         #[arg(long, default_value = "f32")]
         precision: String,
         #[arg(long, default_value_t = 16)]
@@ -136,7 +137,7 @@ enum Cmd {
         plot: Option<PathBuf>,
         #[arg(long, default_value = "auto")]
         device: String,
-        /// Weight storage on the GPU: f32, or f16 (needs SHADER_F16; f32 accumulation).
+        /// Weight storage: f32; f16 on the GPU (needs SHADER_F16); bf16 on the CPU. f32 accumulation.
         #[arg(long, default_value = "f32")]
         precision: String,
         /// Guidance scale (default: the model's config.json `acg.scale`, else 3).
@@ -163,7 +164,7 @@ enum Cmd {
         model: Option<PathBuf>,
         #[arg(long, default_value = "auto")]
         device: String,
-        /// Weight storage on the GPU: f32, or f16 (needs SHADER_F16; f32 accumulation).
+        /// Weight storage: f32; f16 on the GPU (needs SHADER_F16); bf16 on the CPU. f32 accumulation.
         #[arg(long, default_value = "f32")]
         precision: String,
     },
@@ -313,15 +314,41 @@ fn load_policy(model: &Path, dev: &Dev) -> Result<AnyPolicy> {
     load_policy_from(&mut || ck.load(), dev)
 }
 
-fn parse_dev(dev: &Dev) -> Result<(DeviceChoice, GpuOptions)> {
+/// `--precision` per backend: f32 on both; f16 is the GPU's 16-bit format and bf16 the CPU's.
+/// With `--device auto` either 16-bit name asks for 16-bit weights on whichever backend runs
+/// (f16 on a GPU, bf16 on the CPU); naming the other backend's format with an explicit device is
+/// an error rather than a silent f32 run.
+fn parse_dev(dev: &Dev) -> Result<(DeviceChoice, GpuOptions, CpuOptions)> {
     let choice: DeviceChoice = dev.device.parse()?;
-    let precision: Precision = dev.precision.parse()?;
-    Ok((choice, GpuOptions { precision, ..Default::default() }))
+    let (gpu, cpu) = match dev.precision.as_str() {
+        "f32" | "fp32" | "float32" => (Precision::F32, CpuPrecision::F32),
+        "bf16" | "bfloat16" if choice == DeviceChoice::Gpu => {
+            return Err(Error::InvalidArgument(
+                "--precision bf16 is the CPU backend's 16-bit format; on the GPU use --precision f16".into(),
+            ))
+        }
+        "f16" | "fp16" | "float16" | "half" if choice == DeviceChoice::Cpu => {
+            return Err(Error::InvalidArgument(
+                "--precision f16 is the GPU backend's 16-bit format; on the CPU use --precision bf16".into(),
+            ))
+        }
+        "bf16" | "bfloat16" | "f16" | "fp16" | "float16" | "half" => (Precision::F16, CpuPrecision::Bf16),
+        other => {
+            return Err(Error::InvalidArgument(format!(
+                "unknown precision `{other}`: expected f32, f16 (GPU) or bf16 (CPU)"
+            )))
+        }
+    };
+    Ok((
+        choice,
+        GpuOptions { precision: gpu, ..Default::default() },
+        CpuOptions { precision: cpu, kernel: None },
+    ))
 }
 
 fn load_policy_from(source: &mut dyn FnMut() -> Result<ModelWeights>, dev: &Dev) -> Result<AnyPolicy> {
-    let (choice, opts) = parse_dev(dev)?;
-    let (policy, note) = AnyPolicy::new(source, choice, &opts)?;
+    let (choice, opts, cpu) = parse_dev(dev)?;
+    let (policy, note) = AnyPolicy::new_with(source, choice, &opts, &cpu)?;
     if let Some(n) = note {
         eprintln!("acg: {n}");
     }
@@ -529,7 +556,8 @@ fn bench(
         if json {
             println!(
                 "{}",
-                serde_json::json!({"guidance": kind.name(), "device": policy.device_name(), "steps": steps,
+                serde_json::json!({"guidance": kind.name(), "device": policy.device_name(),
+                    "precision": policy.precision(), "steps": steps,
                     "batch": batch, "vl_tokens": vl_tokens, "p50_ms": t.p50_ms, "p95_ms": t.p95_ms})
             );
         } else {

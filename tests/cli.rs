@@ -187,11 +187,68 @@ fn bench_json_lines() {
         assert_eq!(l["batch"], 1);
         assert_eq!(l["vl_tokens"], 5);
         assert!(l["device"].as_str().unwrap().starts_with("cpu"));
+        assert_eq!(l["precision"], "f32");
         assert!(
             l["p50_ms"].as_f64().unwrap() > 0.0
                 && l["p95_ms"].as_f64().unwrap() >= l["p50_ms"].as_f64().unwrap()
         );
     }
+}
+
+#[test]
+fn precision_flags() {
+    let tmp = tempfile::tempdir().unwrap();
+    let c = cases().into_iter().find(|c| c.name == "acg_b1").unwrap();
+    let out = tmp.path().join("bf16.safetensors");
+    let (obs, noise) = (fixtures().join("obs_b1.safetensors"), fixtures().join("noise_b1.safetensors"));
+    let m = model_dir("f32");
+    let run = |device: &str, precision: &str| {
+        acg(&[
+            "sample",
+            "--model",
+            s(&m),
+            "--input",
+            s(&obs),
+            "--noise",
+            s(&noise),
+            "--out",
+            s(&out),
+            "--device",
+            device,
+            "--precision",
+            precision,
+        ])
+    };
+    // bf16 on the CPU: close to PyTorch f32, but not its f32 result.
+    let o = run("cpu", "bf16");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = rel_l2(&read_actions(&out).0, &c.expected);
+    assert!(err <= 5e-3 && err > 1e-6, "bf16 rel L2 {err:e}");
+    // Each backend's 16-bit format named for the other backend is an error, not a silent f32 run.
+    assert_one_line_error(&run("gpu", "bf16"), &["--precision bf16", "CPU", "f16"]);
+    assert_one_line_error(&run("cpu", "f16"), &["--precision f16", "GPU", "bf16"]);
+    assert_one_line_error(&run("cpu", "int8"), &["int8", "f32", "bf16"]);
+    // The bench reports the precision.
+    let o = acg(&[
+        "bench",
+        "--synthetic",
+        "tiny",
+        "--steps",
+        "2",
+        "--vl-tokens",
+        "5",
+        "--reps",
+        "1",
+        "--json",
+        "--guidance",
+        "vanilla",
+        "--precision",
+        "bf16",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let l: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).trim()).unwrap();
+    assert_eq!(l["precision"], "bf16");
+    assert!(l["device"].as_str().unwrap().contains("bf16"), "{l}");
 }
 
 #[test]

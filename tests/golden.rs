@@ -4,6 +4,9 @@ mod common;
 
 use std::collections::HashMap;
 
+use acg::backend::Backend;
+use acg::checkpoint::load_checkpoint;
+use acg::cpu::{CpuBackend, CpuOptions, CpuPrecision};
 use acg::{GuidanceKind, Noise, Policy};
 use common::{cases, model_dir, rel_l2};
 
@@ -37,5 +40,58 @@ fn sequential_schedule_gives_the_same_actions() {
         let err = rel_l2(&fast.data, &seq.data);
         assert!(err <= 1e-5, "{}: acg vs acg-sequential rel L2 {err:.3e}", case.name);
         assert!(rel_l2(&seq.data, &case.expected) <= TOL, "{}: sequential vs torch", case.name);
+    }
+}
+
+/// bf16 weights and matmul inputs on the CPU (everything else f32), against the same PyTorch f32
+/// outputs: the accuracy target of the bf16 path (PyTorch's own full-bf16 head lands at 7e-3 to
+/// 1.1e-2 on N1-2B-sized cases).
+const TOL_BF16: f64 = 5e-3;
+
+fn bf16_policy(model: &str, kernel: Option<acg::cpu::bf16::Kernel>) -> Policy {
+    let opts = CpuOptions { precision: CpuPrecision::Bf16, kernel };
+    Policy::new(CpuBackend::with_options(&opts).unwrap(), load_checkpoint(&model_dir(model)).unwrap())
+        .unwrap()
+}
+
+#[test]
+fn every_golden_case_matches_pytorch_in_bf16() {
+    let mut policies: HashMap<String, Policy> = HashMap::new();
+    let mut worst: f64 = 0.0;
+    for case in &cases() {
+        let p = policies.entry(case.model.clone()).or_insert_with(|| bf16_policy(&case.model, None));
+        let got = p.sample(&case.obs, &Noise::Given(case.noise.clone()), &case.options()).unwrap();
+        let err = rel_l2(&got.data, &case.expected);
+        worst = worst.max(err);
+        println!(
+            "{:<28} {:<10} bf16 ({}) rel L2 {err:.2e}",
+            case.name,
+            case.guidance.kind,
+            p.backend().device_name()
+        );
+        assert!(err <= TOL_BF16, "{}: bf16 relative L2 {err:.3e} > {TOL_BF16:e}", case.name);
+        // bf16 must actually change the arithmetic (a silent f32 run would pass the bound too).
+        assert!(err > 1e-6, "{}: bf16 result identical to f32 ({err:e})", case.name);
+    }
+    println!("worst bf16 rel L2 {worst:.2e}");
+}
+
+#[test]
+fn every_bf16_kernel_runs_the_golden_cases() {
+    use acg::cpu::bf16::Kernel;
+    let all = cases();
+    let picked: Vec<_> = all.iter().filter(|c| c.model == "f32").take(4).collect();
+    for kernel in Kernel::ALL {
+        if !kernel.available() {
+            println!("bf16 kernel `{}` skipped: not supported by this CPU/OS", kernel.name());
+            continue;
+        }
+        let mut p = bf16_policy("f32", Some(kernel));
+        for case in &picked {
+            let got = p.sample(&case.obs, &Noise::Given(case.noise.clone()), &case.options()).unwrap();
+            let err = rel_l2(&got.data, &case.expected);
+            println!("{:<28} {:<10} {:<10} rel L2 {err:.2e}", case.name, case.guidance.kind, kernel.name());
+            assert!(err <= TOL_BF16, "{} on {}: relative L2 {err:.3e}", case.name, kernel.name());
+        }
     }
 }

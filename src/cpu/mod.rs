@@ -2,6 +2,13 @@
 //!
 //! Weights are stored `[count, out, in]` (category-specific ones are transposed at upload) so that a
 //! single small-M kernel, `y = x·Wᵀ`, streams every weight row once for all rows of the batch.
+//!
+//! Two weight precisions ([`CpuPrecision`]): f32 (the default, exact to PyTorch f32 within 1e-4)
+//! and bf16, where every linear's weights are packed once into [`bf16::PackedBf16`] (from the
+//! checkpoint's bf16 bits as they are, without an f32 copy) and multiplied by the bf16 kernels
+//! (AMX / AVX512-BF16 / widening; see [`bf16`]) with the bias, activation and residual add fused
+//! into the product. Activations, LayerNorm, attention, the tables and the Euler update stay f32
+//! in both.
 
 pub mod bf16;
 pub mod gemm;
@@ -12,17 +19,119 @@ use crate::backend::{
     Tensor, WeightLayout,
 };
 use crate::error::{Error, Result};
+use crate::weights::HostData;
 
-#[derive(Default)]
+/// What the CPU backend stores weights in (and multiplies them in).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum CpuPrecision {
+    /// f32 weights and products.
+    #[default]
+    F32,
+    /// bf16 weights (half the memory and the bytes streamed per step), matmul inputs rounded to
+    /// bf16, f32 accumulation.
+    Bf16,
+}
+
+impl std::fmt::Display for CpuPrecision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            CpuPrecision::F32 => "f32",
+            CpuPrecision::Bf16 => "bf16",
+        })
+    }
+}
+
+impl std::str::FromStr for CpuPrecision {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "f32" | "fp32" | "float32" => Ok(CpuPrecision::F32),
+            "bf16" | "bfloat16" => Ok(CpuPrecision::Bf16),
+            _ => Err(Error::InvalidArgument(format!("unknown CPU precision `{s}`: expected f32 or bf16"))),
+        }
+    }
+}
+
+/// Options of [`CpuBackend::with_options`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct CpuOptions {
+    pub precision: CpuPrecision,
+    /// The bf16 kernel (bf16 only): `None` takes `ACG_CPU_KERNEL` if set, else the best this
+    /// machine runs ([`bf16::Kernel::best`]).
+    pub kernel: Option<bf16::Kernel>,
+}
+
+/// One linear's weights as stored: `count` matrices `[out, in]`.
+enum Weights {
+    F32(Vec<f32>),
+    Bf16(Vec<bf16::PackedBf16>),
+}
+
 pub struct CpuBackend {
     tensors: Vec<Vec<f32>>,
     shapes: Vec<(usize, usize)>,
-    weights: Vec<Vec<f32>>,
+    weights: Vec<Weights>,
+    precision: CpuPrecision,
+    /// The bf16 kernel, fixed at construction.
+    kernel: bf16::Kernel,
+}
+
+impl Default for CpuBackend {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 impl CpuBackend {
+    /// An f32 backend.
     pub fn new() -> Self {
-        Self::default()
+        CpuBackend {
+            tensors: Vec::new(),
+            shapes: Vec::new(),
+            weights: Vec::new(),
+            precision: CpuPrecision::F32,
+            kernel: bf16::Kernel::Portable,
+        }
+    }
+
+    /// A backend of the given precision. For bf16, the kernel is checked here: an
+    /// `ACG_CPU_KERNEL` that is no kernel's name, or a kernel this machine cannot run, is an error
+    /// naming it.
+    pub fn with_options(opts: &CpuOptions) -> Result<Self> {
+        let kernel = match opts.precision {
+            CpuPrecision::F32 => bf16::Kernel::Portable,
+            CpuPrecision::Bf16 => match opts.kernel {
+                Some(k) if k.available() => k,
+                Some(k) => {
+                    return Err(Error::Unsupported(format!(
+                        "the {} bf16 kernel cannot run on this machine",
+                        k.name()
+                    )))
+                }
+                None => bf16::Kernel::from_env()?.unwrap_or_else(bf16::Kernel::best),
+            },
+        };
+        Ok(CpuBackend { precision: opts.precision, kernel, ..CpuBackend::new() })
+    }
+
+    pub fn precision(&self) -> CpuPrecision {
+        self.precision
+    }
+
+    /// The bf16 kernel in use (meaningful with [`CpuPrecision::Bf16`]).
+    pub fn bf16_kernel(&self) -> bf16::Kernel {
+        self.kernel
+    }
+
+    /// Bytes of weights held (what a full pass streams at most).
+    pub fn weight_bytes(&self) -> usize {
+        self.weights
+            .iter()
+            .map(|w| match w {
+                Weights::F32(v) => 4 * v.len(),
+                Weights::Bf16(m) => m.iter().map(|p| p.packed_bytes()).sum(),
+            })
+            .sum()
     }
 
     fn check(&self, t: Tensor) {
@@ -39,10 +148,51 @@ impl CpuBackend {
     }
 }
 
+/// Packs `count` matrices of a linear for the bf16 kernels, straight from the stored dtype (bf16
+/// bits are kept; f32 is rounded to nearest even; f16 goes through f32, exactly, then is rounded).
+fn pack_bf16(
+    weight: &HostData,
+    layout: WeightLayout,
+    count: usize,
+    in_dim: usize,
+    out_dim: usize,
+) -> Result<Vec<bf16::PackedBf16>> {
+    let per = in_dim * out_dim;
+    (0..count)
+        .map(|c| {
+            let r = c * per..(c + 1) * per;
+            match (weight, layout) {
+                (HostData::Bf16(v), WeightLayout::OutIn) => {
+                    bf16::PackedBf16::from_bf16_bits(&v[r], out_dim, in_dim)
+                }
+                (HostData::Bf16(v), WeightLayout::InOut) => {
+                    bf16::PackedBf16::from_bf16_bits_kn(&v[r], in_dim, out_dim)
+                }
+                (HostData::F32(v), WeightLayout::OutIn) => bf16::PackedBf16::from_f32(&v[r], out_dim, in_dim),
+                (HostData::F32(v), WeightLayout::InOut) => {
+                    bf16::PackedBf16::from_f32_kn(&v[r], in_dim, out_dim)
+                }
+                (HostData::F16(v), layout) => {
+                    let f: Vec<f32> = v[r].iter().map(|&b| half::f16::from_bits(b).to_f32()).collect();
+                    match layout {
+                        WeightLayout::OutIn => bf16::PackedBf16::from_f32(&f, out_dim, in_dim),
+                        WeightLayout::InOut => bf16::PackedBf16::from_f32_kn(&f, in_dim, out_dim),
+                    }
+                }
+            }
+        })
+        .collect()
+}
+
 impl Backend for CpuBackend {
     fn device_name(&self) -> String {
         let threads = rayon::current_num_threads();
-        format!("cpu ({threads} threads)")
+        match self.precision {
+            CpuPrecision::F32 => format!("cpu ({threads} threads)"),
+            CpuPrecision::Bf16 => {
+                format!("cpu ({threads} threads, bf16 weights, {} kernel)", self.kernel.name())
+            }
+        }
     }
 
     fn tensor(&mut self, rows: usize, cols: usize) -> Result<Tensor> {
@@ -64,10 +214,15 @@ impl Backend for CpuBackend {
         out_dim: usize,
     ) -> Result<Linear> {
         check_linear_sizes(&weight, &bias, count, in_dim, out_dim)?;
-        let weight = weight.into_f32();
-        let w = match layout {
-            WeightLayout::OutIn => weight,
-            WeightLayout::InOut => ops::transpose_each(&weight, count, in_dim, out_dim),
+        let w = match self.precision {
+            CpuPrecision::F32 => {
+                let weight = weight.into_f32();
+                Weights::F32(match layout {
+                    WeightLayout::OutIn => weight,
+                    WeightLayout::InOut => ops::transpose_each(&weight, count, in_dim, out_dim),
+                })
+            }
+            CpuPrecision::Bf16 => Weights::Bf16(pack_bf16(&weight, layout, count, in_dim, out_dim)?),
         };
         self.weights.push(w);
         let b = self.tensor(count, out_dim)?;
@@ -100,9 +255,26 @@ impl Backend for CpuBackend {
         debug_assert_eq!(out.cols, w.out_dim);
         let mut y = self.take(out);
         let xs = &self.tensors[x.id];
-        let ws = &self.weights[w.weight];
         let bias = &self.tensors[w.bias.id];
         let (k, n) = (w.in_dim, w.out_dim);
+        let ws = match &self.weights[w.weight] {
+            Weights::F32(ws) => ws,
+            Weights::Bf16(mats) => {
+                for g in groups.iter().filter(|g| g.rows > 0) {
+                    let xg = &xs[g.x_row * k..(g.x_row + g.rows) * k];
+                    let yg = &mut y[g.out_row * n..(g.out_row + g.rows) * n];
+                    let e = bf16::Epilogue {
+                        bias: Some(&bias[g.index * n..(g.index + 1) * n]),
+                        act: epi.act,
+                        accumulate: epi.accumulate,
+                    };
+                    // The epilogue runs per tile inside the kernel: no second pass over `y`.
+                    bf16::matmul_with(self.kernel, xg, g.rows, &mats[g.index], yg, n, &e);
+                }
+                self.put(out, y);
+                return;
+            }
+        };
         for g in groups {
             if g.rows == 0 {
                 continue;

@@ -282,13 +282,15 @@ pub fn matmul_with(
     match kernel {
         #[cfg(target_arch = "x86_64")]
         Kernel::Amx => {
-            let mp = m.next_multiple_of(amx::TILE_M);
-            with_x_bf16(x, m, k, mp, kp, |xp| {
+            let len = m.div_ceil(amx::TILE_M) * w.kb() * pack::TILE_ELEMS;
+            with_buf(&X_BF16, len, |xp| {
+                amx::pack_x(x, m, k, w.kb(), xp);
+                let xp = &*xp;
                 for_panels(nblocks, 1, parallel, |jb0, jb1| {
-                    // SAFETY: AMX was checked available (CPU, OS permission, AVX-512F); `xp`
-                    // holds `mp × kp` bf16; the panel's n-blocks lie in `w`; the assert above
-                    // bounds `y`'s rows < m and columns < n, and panels are disjoint.
-                    unsafe { amx::panel(xp.as_ptr(), kp, m, w, jb0, jb1, yp.get(), ldy, &raw) }
+                    // SAFETY: AMX was checked available (CPU, OS permission, AVX-512F); `xp` is
+                    // `pack_x`'s layout for m and kb; the panel's n-blocks lie in `w`; the assert
+                    // above bounds `y`'s rows < m and columns < n, and panels are disjoint.
+                    unsafe { amx::panel(xp.as_ptr(), m, w, jb0, jb1, yp.get(), ldy, &raw) }
                 })
             });
         }
@@ -556,7 +558,7 @@ fn with_x_f32<R>(x: &[f32], m: usize, k: usize, kp: usize, f: impl FnOnce(&[f32]
 
 /// One row f32 → bf16 bits ([`f32_to_bf16`]); `VCVTNEPS2BF16` where available (bit-identical,
 /// tested), which keeps the per-call conversion of `x` far below the product's time.
-fn convert_row_bf16(src: &[f32], dst: &mut [u16]) {
+pub(super) fn convert_row_bf16(src: &[f32], dst: &mut [u16]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512bf16") && std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: features checked; the function reads `src` and writes `dst` within their lengths.

@@ -102,7 +102,9 @@ fn check_against(
 #[test]
 fn every_kernel_matches_reference_on_odd_shapes() {
     let ks = kernels();
-    for &m in &[1usize, 5, 17, 34, 49, 98] {
+    // 17, 34, 49, 98: the DiT's rows (AMX: full tiles + 1 or 2 vector rows); 20: 4 vector rows;
+    // 23, 5, 1: partial tiles.
+    for &m in &[1usize, 5, 17, 20, 23, 34, 49, 98] {
         for &k in &[1usize, 7, 33, 100, 257, 1536] {
             for &n in &[1usize, 15, 17, 100, 257] {
                 let x = fill(m * k, (m * 31 + k) as u64);
