@@ -67,9 +67,8 @@ fn flush_bf16(h: u16) -> u16 {
 
 /// A weight matrix packed once (at load) into the tile layout of the module documentation.
 ///
-/// Holds `16·⌈n/16⌉ × 32·⌈k/32⌉` bf16, i.e. `2·n·k` bytes plus padding, 64-byte aligned (2 MiB
-/// aligned, and backed by transparent huge pages where Linux allows it, once it is 4 MiB or more:
-/// the kernels stream it linearly and 4 KiB pages would cost a TLB miss every 4 KiB).
+/// Holds `16·⌈n/16⌉ × 32·⌈k/32⌉` bf16, i.e. `2·n·k` bytes plus padding, 64-byte aligned
+/// (optionally on huge pages, see `TileBuf`).
 pub struct PackedBf16 {
     n: usize,
     k: usize,
@@ -196,12 +195,12 @@ fn check_len(what: &str, len: usize, n: usize, k: usize) -> Result<()> {
     }
 }
 
-/// Zeroed, aligned u16 storage: 64-byte aligned from the allocator when small; on Linux, once it
-/// is ≥ 4 MiB, an anonymous mapping trimmed to 2 MiB alignment with `MADV_HUGEPAGE` set before
-/// the first write, so that the kernel can back it with huge pages (with THP in `madvise` mode, as
-/// on the target VM, nothing else would). `ACG_BF16_NO_THP` (any value) turns that off: with
-/// `defrag = madvise` the first touch compacts memory synchronously, which on a fragmented machine
-/// can make packing several times slower.
+/// Zeroed, 64-byte-aligned u16 storage. With `ACG_BF16_HUGEPAGES=1` (Linux, buffers ≥ 4 MiB) it
+/// is instead an anonymous mapping trimmed to 2 MiB alignment with `MADV_HUGEPAGE` set before
+/// the first write, so that transparent huge pages back it even in THP's `madvise` mode. Off by
+/// default: measured on the 2-core VM (THP `defrag = madvise`, so the first touch compacts memory
+/// synchronously), huge pages made loading the N1-2B head ~30 s slower and gave no chunk-time
+/// difference distinguishable from the machine's noise (one isolated kernel: ~15 % faster).
 struct TileBuf {
     ptr: *mut u16,
     len: usize,
@@ -236,7 +235,7 @@ impl TileBuf {
             };
         }
         #[cfg(target_os = "linux")]
-        if bytes >= 2 * HUGE && std::env::var_os("ACG_BF16_NO_THP").is_none() {
+        if bytes >= 2 * HUGE && std::env::var_os("ACG_BF16_HUGEPAGES").is_some_and(|v| v == "1") {
             if let Some(b) = Self::mapped(len, bytes) {
                 return b;
             }
@@ -356,14 +355,19 @@ mod tests {
     }
 
     #[test]
-    fn large_buffers_are_huge_page_aligned() {
-        // 4 MiB of tiles: takes the mapped path on Linux.
+    fn large_buffers_both_paths() {
+        // 4 MiB of tiles, from the heap and (Linux) from a huge-page mapping.
         let (n, k) = (1024, 2048);
         let w = vec![1.5f32; n * k];
         let p = PackedBf16::from_f32(&w, n, k).unwrap();
-        if cfg!(target_os = "linux") {
-            assert_eq!(p.tiles().as_ptr() as usize % HUGE, 0);
-        }
+        assert_eq!(p.tiles().as_ptr() as usize % 64, 0);
         assert!(p.tiles().iter().all(|&h| h == 0x3fc0));
+        #[cfg(target_os = "linux")]
+        {
+            let b = TileBuf::mapped(n * k, 2 * n * k).expect("anonymous mapping");
+            assert_eq!(b.ptr as usize % HUGE, 0);
+            // SAFETY: the mapping holds n·k zeroed u16.
+            assert!(unsafe { core::slice::from_raw_parts(b.ptr, n * k) }.iter().all(|&h| h == 0));
+        }
     }
 }
