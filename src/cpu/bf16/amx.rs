@@ -26,7 +26,11 @@
 //! ~24 ns at 17 rows and ~44 ns at 34 rows (3 `TDPBF16PS` + 4 tile loads): the tile unit's chain,
 //! not the multiplier, is what remains at 34 rows. Tried and dropped: FMA-ing the rows past the
 //! last full tile with AVX-512 from the weight tile already in L1, instead of a partial tile
-//! (the x broadcasts saturate the load ports: 35 ns per tile at 17 rows, and no better cold).
+//! (the x broadcasts saturate the load ports: 35 ns per tile at 17 rows, and no better cold);
+//! software-pipelining the next B load ahead of the current products (slower cold); 3 row tiles
+//! × 2 n-blocks with one A and one B register, for two weight streams (within noise). Cold,
+//! single-threaded, 1536 → 6144, per weight tile against a plain read of the same bytes: 16–17
+//! rows 87 vs 78–85 ns, 32 rows 103 vs 88, 34 rows 115–130 vs 70–87, 48 rows 150 vs 88.
 //!
 //! Registers alternate because tile registers are not renamed: reloading the register an
 //! in-flight `TDPBF16PS` reads would wait for it. The weight streams are software-prefetched

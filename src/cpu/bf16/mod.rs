@@ -19,15 +19,19 @@
 //! else `ACG_CPU_KERNEL=amx|avx512bf16|avx512|avx2|portable`, else the best the CPU (and, for
 //! AMX, the OS) allows ([`Kernel::best`]). All of them read the same packed layout (see [`pack`]).
 //!
-//! * [`Kernel::Amx`] (`amx.rs`): `TDPBF16PS` on 16×16 f32 C tiles. `x` is the A operand (row-major
-//!   bf16, 16 rows per tile, zero padded), the packed weight tile the B operand. Per 16-column
-//!   n-block, up to 4 C tiles (64 rows of `x`) accumulate over all of `k`; A and B are each double
-//!   buffered in two tile registers (tiles are not renamed, so a reload of the register an
-//!   in-flight `TDPBF16PS` reads would wait for it). Weight tiles are software-prefetched a few
-//!   KiB ahead. Tile state is requested from Linux once per process
+//! * [`Kernel::Amx`] (`amx.rs`): `TDPBF16PS` on 16×16 f32 C tiles. `x` is the A operand, packed
+//!   per call into contiguous 16-row × 32-k tiles (the last row tile configured with its real row
+//!   count), the packed weight tile the B operand. One A load is shared by up to 4 n-blocks
+//!   (`m ≤ 16`) or 2 (`m ≤ 32`); larger `m` runs 3–4 row tiles per n-block, further groups of
+//!   ≤ 64 rows as further passes. The module documentation has the register plan and what was
+//!   measured. Tile state is requested from Linux once per process
 //!   (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`); if refused, AMX is unavailable.
 //! * [`Kernel::Avx512Bf16`] (`avx512bf16.rs`): `VDPBF16PS`, one zmm = 16 columns × one k-pair of
 //!   the weights, times a broadcast pair of one `x` row; 6 rows × 4 n-blocks of accumulators.
+//!   Measured on Sapphire Rapids, a `VDPBF16PS` issues every 1.5 TSC cycles against 0.4 for an f32
+//!   FMA: half the multiply-adds per cycle, so this kernel trails the widening AVX-512 one there
+//!   (it is ordered before it for CPUs without AMX where it may issue at the FMA rate; not
+//!   measured here).
 //! * [`Kernel::Avx512`], [`Kernel::Avx2`], [`Kernel::Portable`] (`fallback.rs`): the weight pair
 //!   widened to two f32 vectors (shift / mask), FMA with broadcast rounded-`x` scalars.
 //!
@@ -39,12 +43,12 @@
 //! Output columns are split into panels (whole n-blocks) over the rayon pool, as the f32 kernel
 //! does; a product below [`PARALLEL_MIN_MACS`] stays on the calling thread.
 //!
-//! # Integration notes (for the backend)
+//! # Use by the backend
 //!
-//! Pack each linear once (`PackedBf16::from_bf16_bits` for checkpoint bf16 — no f32 copy;
-//! `_kn` variants for `[in, out]` storage), keep biases f32, and call [`matmul_fused`] with the
-//! layer's epilogue. Backends that want to reject a bad `ACG_CPU_KERNEL` up front can call
-//! [`Kernel::from_env`].
+//! `CpuBackend` with `CpuPrecision::Bf16` packs each linear once (`PackedBf16::from_bf16_bits`
+//! for checkpoint bf16 — no f32 copy; `_kn` variants for `[in, out]` storage), keeps biases f32,
+//! fixes the kernel at construction ([`Kernel::from_env`], so a bad `ACG_CPU_KERNEL` is an error
+//! there) and calls [`matmul_with`] with the layer's epilogue.
 
 #[cfg(target_arch = "x86_64")]
 mod amx;
