@@ -4,7 +4,7 @@
 //!
 //! ```text
 //! cargo run --release --example bf16_probe [reps] [--warm] [--cold-mb MB] [--floor GBPS]
-//!     [--only amx,avx512,...] [--shapes 1536x1536,6144x1536,...]
+//!     [--only amx,avx512,...] [--shapes 1536x1536,6144x1536,...] [--single]
 //! ```
 //!
 //! Each cell is timed `reps` times (default 20), one call per sample, all implementations
@@ -17,7 +17,11 @@
 //! bandwidth as a fraction of the memory floor (`--floor`, default 24.6 GB/s, the VM's measured
 //! read bandwidth), and the time relative to the f32 kernel. A plain 2-thread read of the same
 //! cold buffers (`read`) is timed in the same loop as the in-run bandwidth ceiling.
+//!
+//! `--single` runs everything on one thread and times it in that thread's CPU time (Linux), which
+//! other processes' load does not inflate: per-core rates for comparing kernels on a busy machine.
 
+use std::sync::OnceLock;
 use std::time::Instant;
 
 use acg::cpu::bf16::{matmul_with, Epilogue, Kernel, PackedBf16};
@@ -36,8 +40,31 @@ fn read_all(buf: &[u64]) -> u64 {
         .reduce(|| 0, u64::wrapping_add)
 }
 
+/// Seconds: this thread's CPU time with `--single` on Linux, else wall-clock time.
+fn now(cpu_time: bool) -> f64 {
+    #[cfg(target_os = "linux")]
+    if cpu_time {
+        let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        // SAFETY: clock_gettime writes one timespec, which `t` is.
+        unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+        return t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9;
+    }
+    let _ = cpu_time;
+    static START: OnceLock<Instant> = OnceLock::new();
+    START.get_or_init(Instant::now).elapsed().as_secs_f64()
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.iter().any(|a| a == "--single") {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("1-thread pool");
+        pool.install(|| run(&args, true));
+    } else {
+        run(&args, false);
+    }
+}
+
+fn run(args: &[String], single: bool) {
     let warm = args.iter().any(|a| a == "--warm");
     let opt =
         |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)?.parse::<f64>().ok());
@@ -59,8 +86,9 @@ fn main() {
         println!("kernel {} not available on this machine: skipped", k.name());
     }
     println!(
-        "threads {}, {reps} samples per cell, median (best); weights {}; floor {floor} GB/s",
+        "threads {}{}, {reps} samples per cell, median (best); weights {}; floor {floor} GB/s",
         rayon::current_num_threads(),
+        if single { " (thread CPU time)" } else { "" },
         if warm {
             "reused (cache-warm)".to_string()
         } else {
@@ -117,16 +145,16 @@ fn main() {
             for r in 0..reps {
                 for (i, &kern) in kernels.iter().enumerate() {
                     let w = &packed[(r * n_impl + i) % c16];
-                    let t = Instant::now();
+                    let t = now(single);
                     matmul_with(kern, &x, m, w, &mut y, n, &Epilogue::STORE);
-                    times[i].push(t.elapsed().as_secs_f64());
+                    times[i].push(now(single) - t);
                 }
-                let t = Instant::now();
+                let t = now(single);
                 matmul_xwt(&x, m, k, &f32s[(r * n_impl + kernels.len()) % c32], n, &mut y32, n, false);
-                times[kernels.len()].push(t.elapsed().as_secs_f64());
-                let t = Instant::now();
+                times[kernels.len()].push(now(single) - t);
+                let t = now(single);
                 sink = sink.wrapping_add(read_all(&reads[(r * n_impl + kernels.len() + 1) % c16]));
-                times[kernels.len() + 1].push(t.elapsed().as_secs_f64());
+                times[kernels.len() + 1].push(now(single) - t);
             }
             std::hint::black_box(sink);
             let f32_med = sorted(times[kernels.len()].clone())[reps / 2];
