@@ -18,7 +18,8 @@ use crate::backend::{Backend, Tensor};
 use crate::checkpoint::load_checkpoint;
 use crate::cpu::CpuBackend;
 use crate::error::{Error, Result};
-use crate::guidance::{gaussian_filter_matrix, Guidance, GuidanceKind};
+use crate::filter::gaussian_filter_matrix;
+use crate::guidance::{Guidance, GuidanceKind};
 use crate::models::{build, ActionModel, EvalPlan, ModelInfo, ModelSpec, ModelWeights, Stream};
 use crate::observation::Observation;
 
@@ -341,14 +342,6 @@ struct Buffers {
     neg_prior: Tensor,
 }
 
-/// Available host memory (`MemAvailable`), where the OS says.
-fn available_memory() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
-}
-
 /// A loaded model on a backend, ready to sample chunks.
 pub struct Policy<B: Backend = CpuBackend> {
     backend: B,
@@ -383,7 +376,7 @@ impl<B: Backend> Policy<B> {
         &self.model.spec().info
     }
     /// The GR00T head config, for GR00T policies.
-    pub fn config(&self) -> Option<&crate::HeadConfig> {
+    pub fn config(&self) -> Option<&crate::models::HeadConfig> {
         self.model.spec().config.gr00t()
     }
     pub fn num_embodiments(&self) -> usize {
@@ -446,7 +439,7 @@ impl<B: Backend> Policy<B> {
         }
         // The initial noise, the result and the mean on the host.
         bytes += 12 * rows;
-        if let Some(avail) = available_memory() {
+        if let Some(avail) = crate::io::available_memory() {
             if bytes > avail {
                 return Err(Error::InvalidArgument(format!(
                     "this chunk needs about {:.1} GiB of working memory ({} rows, {} steps), more than the {:.1} GiB available",

@@ -34,6 +34,8 @@ pub struct Case {
     pub expected: Vec<f32>,
     /// WNG's block-input noise, when the case fixes it.
     pub wng_noise: Option<Vec<f32>>,
+    /// Self-GAD's prior, when the case has one.
+    pub prior: Option<acg::Prior>,
 }
 
 fn f32s(st: &SafeTensors, name: &str) -> (Vec<f32>, Vec<usize>) {
@@ -51,6 +53,11 @@ pub fn cases() -> Vec<Case> {
 /// The baselines' golden cases (cfg, wng, ensemble, smoothing).
 pub fn baseline_cases() -> Vec<Case> {
     load_cases("baselines")
+}
+
+/// Self-GAD's golden cases (a prior with vanilla and ACG, other h and β).
+pub fn prior_cases() -> Vec<Case> {
+    load_cases("prior")
 }
 
 fn load_cases(stem: &str) -> Vec<Case> {
@@ -90,6 +97,11 @@ fn load_cases(stem: &str) -> Vec<Case> {
             if let Some(x) = c.get("n").and_then(|x| x.as_u64()) {
                 guidance.n = x as usize;
             }
+            let prior = c.get("prior_offset").map(|h| acg::Prior {
+                actions: f32s(&st, &format!("{name}.prior")).0,
+                offset: h.as_u64().unwrap() as usize,
+                beta: c["prior_beta"].as_f64().unwrap() as f32,
+            });
             Case {
                 model: c["model"].as_str().unwrap().to_string(),
                 guidance,
@@ -98,6 +110,7 @@ fn load_cases(stem: &str) -> Vec<Case> {
                 noise: f32s(&st, &format!("{name}.noise")).0,
                 expected: f32s(&st, &format!("{name}.actions")).0,
                 wng_noise,
+                prior,
                 name,
             }
         })
@@ -110,7 +123,7 @@ impl Case {
             steps: Some(self.steps),
             guidance: self.guidance.clone(),
             wng_noise: self.wng_noise.clone(),
-            ..Default::default()
+            prior: self.prior.clone(),
         }
     }
 }
@@ -121,4 +134,26 @@ pub fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
     let num: f64 = a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum();
     let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
     (num / den).sqrt()
+}
+
+/// A safetensors file's header (JSON text) and data section, for tests that craft broken files.
+pub fn read_raw(p: &Path) -> (String, Vec<u8>) {
+    let b = std::fs::read(p).unwrap();
+    let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+    (String::from_utf8(b[8..8 + n].to_vec()).unwrap(), b[8 + n..].to_vec())
+}
+
+/// Writes a safetensors file from a header (JSON text, written as given) and a data section.
+pub fn write_raw(p: &Path, header: &str, data: &[u8]) {
+    let mut b = (header.len() as u64).to_le_bytes().to_vec();
+    b.extend_from_slice(header.as_bytes());
+    b.extend_from_slice(data);
+    std::fs::write(p, b).unwrap();
+}
+
+/// The same header with the entry of `name` listed a second time, first (serde_json would keep
+/// one of the two, so the text is edited).
+pub fn with_duplicate_entry(header: &str, name: &str) -> String {
+    let v: serde_json::Value = serde_json::from_str(header).unwrap();
+    format!("{{\"{name}\":{},{}", v[name], &header[1..])
 }
