@@ -4,17 +4,18 @@ use std::str::FromStr;
 
 use crate::backend::Backend;
 use crate::checkpoint::Checkpoint;
-use crate::cpu::CpuBackend;
+use crate::cpu::{CpuBackend, CpuOptions, CpuPrecision};
 use crate::error::{Error, Result};
 use crate::gpu::{GpuBackend, GpuOptions, Precision};
 use crate::models::{ModelInfo, ModelSpec, ModelWeights};
 use crate::observation::Observation;
 use crate::sampler::{Actions, Noise, Policy, SampleOptions};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DeviceChoice {
     Cpu,
     Gpu,
+    #[default]
     Auto,
 }
 
@@ -43,19 +44,47 @@ impl FromStr for DeviceChoice {
     }
 }
 
-/// Parses the device and precision names the CLI and the bindings take (`cpu`|`gpu`|`auto`,
-/// `f32`|`f16`). Precision is how a GPU stores the weights; the CPU backend computes in f32, so
-/// `cpu` with another precision is an error rather than a setting that would be ignored.
-pub fn parse_device(device: &str, precision: &str) -> Result<(DeviceChoice, GpuOptions)> {
+/// The backend choice and each backend's options, as [`parse_device`] reads them from the names
+/// the CLI and the bindings take.
+#[derive(Debug, Clone, Default)]
+pub struct DeviceOptions {
+    pub choice: DeviceChoice,
+    pub gpu: GpuOptions,
+    pub cpu: CpuOptions,
+}
+
+/// Parses the device and precision names the CLI and the bindings take (`cpu`|`gpu`|`auto`;
+/// `f32`|`f16`|`bf16`). f32 works on both backends; f16 is the GPU's 16-bit weight format and
+/// bf16 the CPU's. With `auto` either 16-bit name asks for 16-bit weights on whichever backend
+/// runs (f16 on a GPU, bf16 on the CPU); naming the other backend's format with an explicit
+/// device is an error rather than a silent f32 run.
+pub fn parse_device(device: &str, precision: &str) -> Result<DeviceOptions> {
     let choice: DeviceChoice = device.parse()?;
-    let precision: Precision = precision.parse()?;
-    if choice == DeviceChoice::Cpu && precision != Precision::F32 {
-        return Err(Error::InvalidArgument(format!(
-            "precision {precision} is a GPU weight format; device `cpu` computes in f32: use precision f32, \
-             or device gpu or auto"
-        )));
-    }
-    Ok((choice, GpuOptions { precision, ..Default::default() }))
+    let (gpu, cpu) = match precision {
+        "f32" | "fp32" | "float32" => (Precision::F32, CpuPrecision::F32),
+        "bf16" | "bfloat16" if choice == DeviceChoice::Gpu => {
+            return Err(Error::InvalidArgument(
+                "precision bf16 is the CPU backend's 16-bit format; on the GPU use precision f16".into(),
+            ))
+        }
+        "f16" | "fp16" | "float16" | "half" if choice == DeviceChoice::Cpu => {
+            return Err(Error::InvalidArgument(
+                "precision f16 is the GPU backend's 16-bit format; on the CPU use precision bf16".into(),
+            ))
+        }
+        "bf16" | "bfloat16" | "f16" | "fp16" | "float16" | "half" => (Precision::F16, CpuPrecision::Bf16),
+        other => {
+            return Err(Error::InvalidArgument(format!(
+                "unknown precision `{}`: expected f32, f16 (GPU) or bf16 (CPU)",
+                other.escape_debug()
+            )))
+        }
+    };
+    Ok(DeviceOptions {
+        choice,
+        gpu: GpuOptions { precision: gpu, ..Default::default() },
+        cpu: CpuOptions { precision: cpu, kernel: None },
+    })
 }
 
 /// A policy on whichever backend was chosen.
@@ -82,8 +111,18 @@ impl AnyPolicy {
         choice: DeviceChoice,
         gpu: &GpuOptions,
     ) -> Result<(Self, Option<String>)> {
+        AnyPolicy::open_with(dir, choice, gpu, &CpuOptions::default())
+    }
+
+    /// [`AnyPolicy::open`] with CPU backend options (e.g. bf16 weights).
+    pub fn open_with(
+        dir: &std::path::Path,
+        choice: DeviceChoice,
+        gpu: &GpuOptions,
+        cpu: &CpuOptions,
+    ) -> Result<(Self, Option<String>)> {
         let ck = Checkpoint::open(dir)?;
-        AnyPolicy::new(&mut || ck.load(), choice, gpu)
+        AnyPolicy::new_with(&mut || ck.load(), choice, gpu, cpu)
     }
 
     /// Loads the weights `source` gives onto the chosen device. With `Auto`, a GPU that cannot be
@@ -95,8 +134,18 @@ impl AnyPolicy {
         choice: DeviceChoice,
         gpu: &GpuOptions,
     ) -> Result<(Self, Option<String>)> {
+        AnyPolicy::new_with(source, choice, gpu, &CpuOptions::default())
+    }
+
+    /// [`AnyPolicy::new`] with CPU backend options, used when the CPU is chosen (or fallen back to).
+    pub fn new_with(
+        source: &mut dyn FnMut() -> Result<ModelWeights>,
+        choice: DeviceChoice,
+        gpu: &GpuOptions,
+        cpu_opts: &CpuOptions,
+    ) -> Result<(Self, Option<String>)> {
         let cpu = |source: &mut dyn FnMut() -> Result<ModelWeights>| -> Result<Self> {
-            Ok(AnyPolicy::Cpu(Policy::new(CpuBackend::new(), source()?)?))
+            Ok(AnyPolicy::Cpu(Policy::new(CpuBackend::with_options(cpu_opts)?, source()?)?))
         };
         match choice {
             DeviceChoice::Cpu => Ok((cpu(source)?, None)),
@@ -127,6 +176,14 @@ impl AnyPolicy {
 
     pub fn device_name(&self) -> String {
         dispatch!(self, p => p.backend().device_name())
+    }
+
+    /// The weight precision in use (`f32`, `bf16` on the CPU, `f16` on a GPU).
+    pub fn precision(&self) -> String {
+        match self {
+            AnyPolicy::Cpu(p) => p.backend().precision().to_string(),
+            AnyPolicy::Gpu(p) => p.backend().precision().to_string(),
+        }
     }
 
     /// The adapter line of a GPU policy (name, backend, driver, features), None on the CPU.

@@ -127,10 +127,10 @@ def test_bad_device_and_precision_are_value_errors():
         acg.Policy(FIXTURES / "f32", device="tpu")
     with pytest.raises(ValueError, match="unknown precision `f8`"):
         acg.Policy(FIXTURES / "f32", precision="f8")
-    with pytest.raises(ValueError, match="precision f16 is a GPU weight format"):
+    with pytest.raises(ValueError, match="precision f16 is the GPU backend's 16-bit format"):
         acg.Policy(FIXTURES / "f32", device="cpu", precision="f16")
-    with pytest.raises(ValueError, match='precision "bf16" is not available yet'):
-        acg.Policy(FIXTURES / "f32", precision="bf16")
+    with pytest.raises(ValueError, match="precision bf16 is the CPU backend's 16-bit format"):
+        acg.Policy(FIXTURES / "f32", device="gpu", precision="bf16")
 
 
 # ---------------------------------------------------------------- OSError: files
