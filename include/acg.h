@@ -200,7 +200,7 @@ void acg_sample_options_init(AcgSampleOptions *opts);
 
 /**
  * Loads a checkpoint folder (config.json + model.safetensors or shards). `device`: "cpu", "gpu" or
- * "auto" (NULL = "cpu"); `precision`: "f32" or "f16" (GPU weight storage; NULL = "f32"). Returns
+ * "auto" (NULL = "cpu"); `precision`: "f32", "f16" (GPU weight storage) or "bf16" (CPU weights; NULL = "f32"). Returns
  * NULL on failure, with the status in `*status` (when `status` is not NULL) and the message in
  * `acg_last_error()`.
  *

@@ -326,7 +326,7 @@ pub unsafe extern "C" fn acg_sample_options_init(opts: *mut AcgSampleOptions) {
 }
 
 /// Loads a checkpoint folder (config.json + model.safetensors or shards). `device`: "cpu", "gpu" or
-/// "auto" (NULL = "cpu"); `precision`: "f32" or "f16" (GPU weight storage; NULL = "f32"). Returns
+/// "auto" (NULL = "cpu"); `precision`: "f32", "f16" (GPU weight storage) or "bf16" (CPU weights; NULL = "f32"). Returns
 /// NULL on failure, with the status in `*status` (when `status` is not NULL) and the message in
 /// `acg_last_error()`.
 ///
@@ -349,8 +349,8 @@ pub unsafe extern "C" fn acg_policy_load(
         let (dir, device, precision) = unsafe {
             (c_str(dir, "dir", "")?, c_str(device, "device", "cpu")?, c_str(precision, "precision", "f32")?)
         };
-        let (choice, gpu) = parse_device(device, precision)?;
-        let (inner, note) = AnyPolicy::open(Path::new(dir), choice, &gpu)?;
+        let d = parse_device(device, precision)?;
+        let (inner, note) = AnyPolicy::open_with(Path::new(dir), d.choice, &d.gpu, &d.cpu)?;
         if let Some(n) = note {
             // The CLI prints `--device auto`'s fallback on stderr too.
             eprintln!("acg: {n}");

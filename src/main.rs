@@ -55,13 +55,17 @@ struct DeviceArgs {
     /// cpu | gpu | auto (a hardware GPU when one is usable, else the CPU) [default: auto; bench: cpu]
     #[arg(long)]
     device: Option<String>,
-    /// Weight storage on the GPU: f32, or f16 (needs SHADER_F16; f32 accumulation).
+    /// Weight storage: f32; f16 on the GPU (needs SHADER_F16); bf16 on the CPU. f32 accumulation.
     #[arg(long, default_value = "f32")]
     precision: String,
 }
 
+/// The backend choice and both backends' options.
+type Dev = acg::device::DeviceOptions;
+
 impl DeviceArgs {
-    fn parse(&self, default: DeviceChoice) -> Result<(DeviceChoice, GpuOptions)> {
+    /// `--precision` per backend: see [`acg::device::parse_device`].
+    fn parse(&self, default: DeviceChoice) -> Result<Dev> {
         let device = self.device.clone().unwrap_or_else(|| default.name().to_string());
         acg::device::parse_device(&device, &self.precision)
     }
@@ -342,11 +346,8 @@ fn model_inputs(ck: &Checkpoint) -> Vec<(String, PathBuf)> {
 /// Loads the weights onto the device. The `--device auto` note (for stderr) is returned, for the
 /// caller to print once nothing can fail any more before its first output, so that the note never
 /// precedes an error line.
-fn load(
-    source: &mut dyn FnMut() -> Result<ModelWeights>,
-    dev: &(DeviceChoice, GpuOptions),
-) -> Result<(AnyPolicy, Option<String>)> {
-    AnyPolicy::new(source, dev.0, &dev.1)
+fn load(source: &mut dyn FnMut() -> Result<ModelWeights>, dev: &Dev) -> Result<(AnyPolicy, Option<String>)> {
+    AnyPolicy::new_with(source, dev.choice, &dev.gpu, &dev.cpu)
 }
 
 fn print_note(note: Option<String>) {
@@ -694,7 +695,8 @@ fn bench(
         if json {
             println!(
                 "{}",
-                serde_json::json!({"guidance": g.kind.name(), "device": policy.device_name(), "steps": steps,
+                serde_json::json!({"guidance": g.kind.name(), "device": policy.device_name(),
+                    "precision": policy.precision(), "steps": steps,
                     "batch": batch, "vl_tokens": vl_tokens, "scale": g.scale, "blocks": g.blocks,
                     "p50_ms": t.p50_ms, "p95_ms": t.p95_ms, "variant": spec.info.variant})
             );

@@ -22,7 +22,6 @@ use pyo3::types::{PyDict, PyList};
 
 use crate::device::{parse_device, AnyPolicy};
 use crate::error::{Error, ErrorClass};
-use crate::gpu::Precision;
 use crate::guidance::{Guidance, GuidanceKind, GuidanceParams, DEFAULT_SCALE};
 use crate::models::ModelInfo;
 use crate::observation::Observation;
@@ -197,7 +196,9 @@ struct CallRecord {
 ///
 /// ``device``: ``"cpu"``, ``"gpu"`` (a wgpu adapter; ``RuntimeError`` when none is usable) or
 /// ``"auto"`` (a hardware GPU when usable, else the CPU, with a ``RuntimeWarning`` saying why).
-/// ``precision``: ``"f32"``, or ``"f16"`` (GPU weight storage, f32 accumulation).
+/// ``precision``: ``"f32"`` (both backends), ``"f16"`` (GPU weight storage) or ``"bf16"`` (CPU
+/// weights in bf16 through the AMX / AVX512-BF16 kernels); products accumulate in f32. With
+/// ``device="auto"`` either 16-bit name picks the running backend's 16-bit format.
 ///
 /// Thread safety: ``sample`` releases the GIL, so policies in different threads run in parallel;
 /// calls on one policy from several threads are serialised by a lock.
@@ -216,16 +217,9 @@ impl PyPolicy {
     #[new]
     #[pyo3(signature = (model_dir, device = "cpu", precision = "f32"))]
     fn new(py: Python<'_>, model_dir: PathBuf, device: &str, precision: &str) -> PyResult<Self> {
-        if matches!(precision.to_ascii_lowercase().as_str(), "bf16" | "bfloat16")
-            && precision.parse::<Precision>().is_err()
-        {
-            return Err(value_error(format!(
-                "precision \"{precision}\" is not available yet in this build of acg: use \"f32\" or \"f16\" \
-                 (bf16 checkpoints are read and converted to f32)"
-            )));
-        }
-        let (choice, gpu) = parse_device(device, precision).map_err(to_py)?;
-        let (inner, note) = py.detach(|| AnyPolicy::open(&model_dir, choice, &gpu)).map_err(to_py)?;
+        let d = parse_device(device, precision).map_err(to_py)?;
+        let (inner, note) =
+            py.detach(|| AnyPolicy::open_with(&model_dir, d.choice, &d.gpu, &d.cpu)).map_err(to_py)?;
         if let Some(n) = note {
             let msg = std::ffi::CString::new(n.replace('\0', " "))?;
             PyErr::warn(py, py.get_type::<PyRuntimeWarning>().as_any(), &msg, 1)?;

@@ -35,6 +35,21 @@ def test_golden_case_matches_pytorch(case, t):
     assert err <= TOL, f"{case['name']}: relative L2 {err:.3e} > {TOL}"
 
 
+BF16_CASES = [(c, t) for c, t in load_cases("cases") if c["guidance"] in ("vanilla", "acg")]
+
+
+@pytest.mark.parametrize("case,t", BF16_CASES, ids=[c["name"] for c, _ in BF16_CASES])
+def test_cpu_bf16_is_within_5e_3_of_pytorch_f32(case, t):
+    # precision="bf16" on the CPU: bf16 weights and matmul inputs, f32 accumulation (issue 9's
+    # accuracy target, as tests/golden.rs checks it for every kernel).
+    key = case["model"] + "/bf16"
+    if key not in _policies:
+        _policies[key] = acg.Policy(FIXTURES / case["model"], device="cpu", precision="bf16")
+    got = _policies[key].sample(t["vl_embeds"], t["state"], t["embodiment_id"], **sample_kwargs(case, t))
+    err = rel_l2(got, t["actions"])
+    assert err <= 5e-3, f"{case['name']} in bf16: relative L2 {err:.3e} > 5e-3"
+
+
 def test_every_fixture_case_ran():
     # 17 core cases, 6 Self-GAD prior cases and 12 baselines minus the 2 WNG ones.
     assert len(CASES) >= 33
