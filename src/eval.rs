@@ -105,7 +105,7 @@ impl EvalOptions {
 }
 
 /// The observation the task encodes for a model of `spec` (the first scene of the first seed).
-fn task_observation(spec: &ModelSpec, opts: &EvalOptions) -> Result<Observation> {
+fn task_observation(spec: &ModelSpec, opts: &EvalOptions) -> Result<Observation<'static>> {
     let width = spec.config.gr00t().map(|c| c.dit.cross_attention_dim).ok_or_else(|| {
         Error::Unsupported(format!(
             "the {} task encodes GR00T observations; this model is {}",

@@ -18,6 +18,7 @@
 //! binary. A controller embedding the library builds with `default-features = false`.
 
 pub mod backend;
+pub mod capi;
 pub mod checkpoint;
 pub mod cpu;
 pub mod device;
@@ -29,6 +30,8 @@ pub mod io;
 pub mod metrics;
 pub mod models;
 pub mod observation;
+#[cfg(feature = "python")]
+mod python;
 pub mod sampler;
 pub(crate) mod weights;
 
@@ -41,8 +44,8 @@ pub mod sim;
 #[cfg(feature = "app")]
 pub mod synthetic;
 
-pub use error::{Error, Result};
-pub use guidance::{Guidance, GuidanceKind};
+pub use error::{Error, ErrorClass, Result};
+pub use guidance::{Guidance, GuidanceKind, GuidanceParams};
 pub use models::{HeadConfig, ModelInfo, ModelSpec, ModelWeights};
 pub use observation::Observation;
 pub use sampler::{Actions, Noise, Policy, Prior, SampleOptions};

@@ -16,10 +16,11 @@ use acg::checkpoint::{expected_tensors, Checkpoint};
 use acg::device::{AnyPolicy, DeviceChoice};
 use acg::error::escape;
 use acg::eval::{check_plot_path, EvalOptions};
-use acg::gpu::{GpuBackend, GpuOptions, Precision};
-use acg::guidance::{parse_blocks, DEFAULT_ENSEMBLE, DEFAULT_SCALE, DEFAULT_SIGMA};
+use acg::gpu::{GpuBackend, GpuOptions};
+use acg::guidance::{parse_blocks, DEFAULT_SCALE};
 use acg::io::{available_memory, check_output, human_bytes};
 use acg::metrics::{atv, jerk_rms};
+use acg::models::gr00t::{BaseModel, BlockKind, TensorLayout, LEROBOT_TENSOR_PREFIX, TENSOR_PREFIX};
 use acg::models::ModelConfig;
 use acg::models::{ExpertKind, Pi0Config, SmolVlaConfig};
 use acg::observation::{read_noise, write_f32};
@@ -27,8 +28,8 @@ use acg::sampler::{check_request, MAX_BATCH, MAX_STEPS};
 use acg::sim::TaskSpec;
 use acg::synthetic::{random_expert_weights, random_observation, random_prefix_observation, random_weights};
 use acg::{
-    Error, Guidance, GuidanceKind, HeadConfig, ModelInfo, ModelSpec, ModelWeights, Noise, Observation,
-    Result, SampleOptions,
+    Error, Guidance, GuidanceKind, GuidanceParams, HeadConfig, ModelInfo, ModelSpec, ModelWeights, Noise,
+    Observation, Result, SampleOptions,
 };
 
 /// The model `acg demo` and `acg eval` run when given none: shipped with the repository.
@@ -55,19 +56,19 @@ struct DeviceArgs {
     /// cpu | gpu | auto (a hardware GPU when one is usable, else the CPU) [default: auto; bench: cpu]
     #[arg(long)]
     device: Option<String>,
-    /// Weight storage on the GPU: f32, or f16 (needs SHADER_F16; f32 accumulation).
+    /// Weight storage: f32; f16 on the GPU (needs SHADER_F16); bf16 on the CPU. f32 accumulation.
     #[arg(long, default_value = "f32")]
     precision: String,
 }
 
+/// The backend choice and both backends' options.
+type Dev = acg::device::DeviceOptions;
+
 impl DeviceArgs {
-    fn parse(&self, default: DeviceChoice) -> Result<(DeviceChoice, GpuOptions)> {
-        let choice = match &self.device {
-            Some(d) => d.parse()?,
-            None => default,
-        };
-        let precision: Precision = self.precision.parse()?;
-        Ok((choice, GpuOptions { precision, ..Default::default() }))
+    /// `--precision` per backend: see [`acg::device::parse_device`].
+    fn parse(&self, default: DeviceChoice) -> Result<Dev> {
+        let device = self.device.clone().unwrap_or_else(|| default.name().to_string());
+        acg::device::parse_device(&device, &self.precision)
     }
 }
 
@@ -98,20 +99,44 @@ struct GuidanceArgs {
 }
 
 impl GuidanceArgs {
-    /// The guidances asked for, parameters defaulting to the model's recommendation.
+    /// The guidances asked for, parameters defaulting to the model's recommendation
+    /// ([`Guidance::resolve`], as the bindings do). With one kind, a parameter it does not use is an
+    /// error; in a list, each kind takes the parameters it uses (`--scale` applies to the acg and
+    /// cfg of `vanilla,acg,cfg`), and a parameter no listed kind uses is an error.
     fn build(&self, default_kinds: &str, info: &ModelInfo) -> Result<Vec<Guidance>> {
         let list = self.guidance.as_deref().unwrap_or(default_kinds);
-        let scale = self.scale.unwrap_or(info.recommended_scale.unwrap_or(DEFAULT_SCALE));
-        let blocks = match &self.blocks {
-            Some(b) => parse_blocks(b)?,
-            None => info.default_acg_blocks.clone(),
+        let kinds: Vec<GuidanceKind> =
+            list.split(',').map(|name| name.trim().parse()).collect::<Result<_>>()?;
+        let given = GuidanceParams {
+            scale: self.scale,
+            blocks: self.blocks.as_deref().map(parse_blocks).transpose()?,
+            sigma: self.sigma,
+            n: self.n,
         };
-        let (sigma, n) = (self.sigma.unwrap_or(DEFAULT_SIGMA), self.n.unwrap_or(DEFAULT_ENSEMBLE));
-        list.split(',')
-            .map(|name| {
-                let kind: GuidanceKind = name.trim().parse()?;
-                let blocks = if kind.uses_blocks() { blocks.clone() } else { Vec::new() };
-                Ok(Guidance { kind, scale, blocks, sigma, n })
+        if kinds.len() == 1 {
+            return Ok(vec![Guidance::resolve(kinds[0], &given, info)?]);
+        }
+        let unused = [
+            ("scale", given.scale.is_some(), kinds.iter().any(|k| k.uses_scale())),
+            ("blocks", given.blocks.is_some(), kinds.iter().any(|k| k.uses_blocks())),
+            ("sigma", given.sigma.is_some(), kinds.iter().any(|k| k.uses_sigma())),
+            ("n", given.n.is_some(), kinds.iter().any(|k| k.uses_n())),
+        ];
+        if let Some((name, ..)) = unused.iter().find(|(_, is_given, used)| *is_given && !used) {
+            return Err(Error::Guidance(format!(
+                "`--{name}` applies to none of the guidance kinds `{list}`"
+            )));
+        }
+        kinds
+            .into_iter()
+            .map(|kind| {
+                let params = GuidanceParams {
+                    scale: given.scale.filter(|_| kind.uses_scale()),
+                    blocks: given.blocks.clone().filter(|_| kind.uses_blocks()),
+                    sigma: given.sigma.filter(|_| kind.uses_sigma()),
+                    n: given.n.filter(|_| kind.uses_n()),
+                };
+                Guidance::resolve(kind, &params, info)
             })
             .collect()
     }
@@ -159,16 +184,17 @@ enum Cmd {
         /// Checkpoint folder (its recommended ACG settings are the defaults).
         #[arg(long, conflicts_with = "synthetic", required_unless_present = "synthetic")]
         model: Option<PathBuf>,
-        /// n1-2b | tiny | smolvla | pi0 | pi05: random weights of that size, built in memory
-        /// (smolvla: SmolVLA-base's expert; pi0, pi05: the gemma_300m expert).
+        /// n1-2b | n1.5-3b | n1.6-3b | n1.7 | tiny | smolvla | pi0 | pi05: random weights of that
+        /// size, built in memory (the released GR00T heads' configs; N1.6/N1.7 observations get
+        /// image and text tokens; smolvla: SmolVLA-base's expert; pi0, pi05: the gemma_300m expert).
         #[arg(long)]
         synthetic: Option<String>,
         #[command(flatten)]
         dev: DeviceArgs,
         #[command(flatten)]
         g: GuidanceArgs,
-        /// Euler steps per chunk, 1..=10000 [default: the model's, 16 for GR00T-N1, 10 for the
-        /// VLA experts].
+        /// Euler steps per chunk, 1..=10000 [default: the model's: 16 for GR00T-N1, 4 for N1.5+,
+        /// 10 for the VLA experts].
         #[arg(long, allow_negative_numbers = true)]
         steps: Option<usize>,
         /// VL tokens (GR00T) or prefix tokens P (SmolVLA, π0, π0.5) per observation, 1..=16384
@@ -326,11 +352,8 @@ fn model_inputs(ck: &Checkpoint) -> Vec<(String, PathBuf)> {
 /// Loads the weights onto the device. The `--device auto` note (for stderr) is returned, for the
 /// caller to print once nothing can fail any more before its first output, so that the note never
 /// precedes an error line.
-fn load(
-    source: &mut dyn FnMut() -> Result<ModelWeights>,
-    dev: &(DeviceChoice, GpuOptions),
-) -> Result<(AnyPolicy, Option<String>)> {
-    AnyPolicy::new(source, dev.0, &dev.1)
+fn load(source: &mut dyn FnMut() -> Result<ModelWeights>, dev: &Dev) -> Result<(AnyPolicy, Option<String>)> {
+    AnyPolicy::new_with(source, dev.choice, &dev.gpu, &dev.cpu)
 }
 
 fn print_note(note: Option<String>) {
@@ -455,30 +478,7 @@ fn info(model: &Path) -> Result<()> {
         ck.dtypes().into_iter().collect::<Vec<_>>().join(", ")
     );
     match &spec.config {
-        ModelConfig::Gr00t(c) => {
-            println!(
-                "  embodiments E = {} (config max_num_embodiments = {})",
-                ck.num_embodiments, c.max_num_embodiments
-            );
-            println!(
-                "  action_dim A = {}, action_horizon T = {}, max_state_dim = {}",
-                c.action_dim, c.action_horizon, c.max_state_dim
-            );
-            println!(
-                "  DiT: {} blocks, {} heads × {} = D {}, hidden H = {}, cross-attention K/V width {}",
-                c.dit.num_layers,
-                c.dit.num_attention_heads,
-                c.dit.attention_head_dim,
-                c.d(),
-                c.hidden_size,
-                c.dit.cross_attention_dim
-            );
-            println!("  self-attention blocks (perturbable by ACG): {:?}", spec.info.self_attention_blocks);
-            println!(
-                "  default steps N = {}, time buckets = {}",
-                c.num_inference_timesteps, c.num_timestep_buckets
-            );
-        }
+        ModelConfig::Gr00t(c) => info_gr00t(&ck, &spec, c),
         ModelConfig::SmolVla(_) | ModelConfig::Pi0(_) => info_expert(&spec.config, &spec.info),
     }
     let scale = spec.info.recommended_scale.unwrap_or(DEFAULT_SCALE);
@@ -561,16 +561,95 @@ fn info_expert(config: &ModelConfig, info: &ModelInfo) {
     println!("  default steps N = {} (t from 1 to 0, dt = −1/N)", a.default_steps);
 }
 
+/// `acg info`'s lines for a GR00T head.
+fn info_gr00t(ck: &Checkpoint, spec: &ModelSpec, c: &HeadConfig) {
+    match (&c.tensor_layout, &c.base_model) {
+        (TensorLayout::Isaac, _) => println!("  layout: Isaac-GR00T ({TENSOR_PREFIX}*)"),
+        (TensorLayout::LeRobot, base) => {
+            let from = match base {
+                Some(BaseModel::Folder(p)) => format!("base config {}", p.display()),
+                Some(BaseModel::Released(id)) => {
+                    format!("the released config of {id}, widths from the tensors")
+                }
+                None => "the policy's config".into(),
+            };
+            println!("  layout: LeRobot saved policy ({LEROBOT_TENSOR_PREFIX}*), head config from {from}")
+        }
+    }
+    println!(
+        "  embodiments E = {} (config max_num_embodiments = {})",
+        ck.num_embodiments, c.max_num_embodiments
+    );
+    let history = match c.state_history_length {
+        1 => String::new(),
+        n => format!(" × state_history_length {n} = {}", c.state_width()),
+    };
+    println!(
+        "  action_dim A = {}, action_horizon T = {}, max_state_dim = {}{history}",
+        c.action_dim, c.action_horizon, c.max_state_dim
+    );
+    let vl_sa = match &c.vl_self_attention {
+        Some(v) => {
+            format!("{} blocks, {} heads × {}", v.num_layers, v.num_attention_heads, v.attention_head_dim)
+        }
+        None => "none".into(),
+    };
+    println!(
+        "  VL tokens: width C = {}; vlln (affine LayerNorm): {}; VL self-attention (once per chunk): {vl_sa}",
+        c.vl_width(),
+        if c.use_vlln { "yes" } else { "no" },
+    );
+    println!(
+        "  DiT: {} blocks, {} heads × {} = D {}, hidden H = {}, cross-attention K/V width {}",
+        c.dit.num_layers,
+        c.dit.num_attention_heads,
+        c.dit.attention_head_dim,
+        c.d(),
+        c.hidden_size,
+        c.dit.cross_attention_dim
+    );
+    let future = match c.num_future_tokens {
+        0 => String::new(),
+        f => format!(" + {f} future tokens"),
+    };
+    println!("  DiT sequence: state token{future} + {} action tokens = {}", c.action_horizon, c.seq_len());
+    for kind in [BlockKind::CrossAll, BlockKind::CrossNonImage, BlockKind::CrossImage] {
+        let blocks = c.blocks_of(kind);
+        if !blocks.is_empty() {
+            println!("  cross-attention to {}: blocks {blocks:?}", kind.describe());
+        }
+    }
+    match c.attend_text_every_n_blocks {
+        Some(n) => println!(
+            "  AlternateVLDiT (attend_text_every_n_blocks = {n}): observations need vl_attention_mask and image_mask [B, S]"
+        ),
+        None => println!(
+            "  observation masks: not used (every VL token is attended to, as upstream; a padding mask is refused)"
+        ),
+    }
+    if c.mask_token {
+        println!("  mask_token: present (training-time state dropout; unused at inference)");
+    }
+    println!("  self-attention blocks (perturbable by ACG): {:?}", spec.info.self_attention_blocks);
+    println!("  default steps N = {}, time buckets = {}", c.num_inference_timesteps, c.num_timestep_buckets);
+}
+
+/// The `--synthetic` models.
+const SYNTHETIC: &str = "n1-2b, n1.5-3b, n1.6-3b, n1.7, tiny, smolvla, pi0 or pi05";
+
 /// The config and embodiment count of a `--synthetic` model.
 fn synthetic_config(name: &str) -> Result<(ModelConfig, usize)> {
     match name {
         "n1-2b" => Ok((ModelConfig::Gr00t(HeadConfig::n1_2b()), 32)),
+        "n1.5-3b" => Ok((ModelConfig::Gr00t(HeadConfig::n1_5_3b()), 32)),
+        "n1.6-3b" => Ok((ModelConfig::Gr00t(HeadConfig::n1_6_3b()), 32)),
+        "n1.7" | "n1.7-3b" => Ok((ModelConfig::Gr00t(HeadConfig::n1_7_3b()), 32)),
         "tiny" => Ok((ModelConfig::Gr00t(HeadConfig::tiny()), 4)),
         "smolvla" => Ok((ModelConfig::SmolVla(SmolVlaConfig::base()), 1)),
         "pi0" => Ok((ModelConfig::Pi0(Pi0Config::base(ExpertKind::Pi0)), 1)),
         "pi05" => Ok((ModelConfig::Pi0(Pi0Config::base(ExpertKind::Pi05)), 1)),
         other => Err(Error::InvalidArgument(format!(
-            "unknown --synthetic model `{}` (expected n1-2b, tiny, smolvla, pi0 or pi05)",
+            "unknown --synthetic model `{}` (expected {SYNTHETIC})",
             escape(other)
         ))),
     }
@@ -634,9 +713,7 @@ fn bench(
             (None, spec, Some(cfg))
         }
         (None, None) => {
-            return Err(Error::InvalidArgument(
-                "give --model DIR or --synthetic n1-2b|tiny|smolvla|pi0|pi05".into(),
-            ))
+            return Err(Error::InvalidArgument(format!("give --model DIR or --synthetic ({SYNTHETIC})")))
         }
     };
     let gs = g.build("vanilla,acg,acg-sequential", &spec.info)?;
@@ -678,7 +755,11 @@ fn bench(
             let mut obs = random_observation(cfg, spec.info.num_embodiments, size.batch, tokens, 11);
             if with_uncond {
                 let u = obs.vl_embeds.clone();
+                let masks = (obs.vl_attention_mask.clone(), obs.image_mask.clone());
                 obs = obs.with_uncond(u, tokens)?;
+                if let (Some(a), Some(i)) = masks {
+                    obs = obs.with_mask("vl_attention_mask_uncond", a)?.with_mask("image_mask_uncond", i)?;
+                }
             }
             obs
         }
@@ -703,7 +784,9 @@ fn bench(
             (Some(ck), _) => ck.load(),
             (None, Some(ModelConfig::Gr00t(h))) => Ok(random_weights(h, spec.info.num_embodiments, 7)),
             (None, Some(c)) => Ok(random_expert_weights(c, 7)),
-            (None, None) => Err(Error::InvalidArgument("give --model DIR or --synthetic".into())),
+            (None, None) => {
+                Err(Error::InvalidArgument(format!("give --model DIR or --synthetic ({SYNTHETIC})")))
+            }
         }
     };
     let label = model
@@ -734,10 +817,11 @@ fn bench(
         if json {
             println!(
                 "{}",
-                serde_json::json!({"guidance": g.kind.name(), "device": policy.device_name(), "steps": steps,
+                serde_json::json!({"guidance": g.kind.name(), "device": policy.device_name(),
+                    "precision": policy.precision(), "steps": steps,
                     "batch": batch, "vl_tokens": vl_tokens, "scale": g.scale, "blocks": g.blocks,
                     "p50_ms": t.p50_ms, "p95_ms": t.p95_ms, "ratio_to_vanilla": ratio,
-                    "model": spec.info.variant})
+                    "variant": spec.info.variant})
             );
         } else {
             let ratio = ratio.map(|r| format!("{r:.2}×")).unwrap_or_else(|| "-".into());

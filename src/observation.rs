@@ -8,7 +8,12 @@
 //! Two kinds of observation files exist: GR00T's (`vl_embeds`, `state`, `embodiment_id`, …) and the
 //! prefix-KV experts' (SmolVLA, π0, π0.5: `prefix_keys`, `prefix_values`, `prefix_mask`, π0's
 //! `state`, CFG's `_uncond` trio; see [`Prefix`]). A file holds one kind.
+//!
+//! The float inputs are [`Cow`]s: an observation built from a file or from vectors owns them, one
+//! built over a caller's memory (the Python and C bindings: a numpy array, a `const float*`) borrows
+//! them for as long as the observation lives, so the large VL token array is read where it lies.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -16,26 +21,30 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{Error, Result};
 
-/// A batch of B observations.
+/// A batch of B observations, owning its float data (`Observation<'static>`) or borrowing it.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Observation {
+pub struct Observation<'a> {
     pub batch: usize,
     pub vl_tokens: usize,
     pub vl_width: usize,
     /// `[B, S, vl_width]` row-major.
-    pub vl_embeds: Vec<f32>,
+    pub vl_embeds: Cow<'a, [f32]>,
     pub state_dim: usize,
     /// `[B, state_dim]`; zero-padded to the model's `max_state_dim` at sampling.
-    pub state: Vec<f32>,
+    pub state: Cow<'a, [f32]>,
     /// `[B]`.
     pub embodiment_id: Vec<i64>,
     /// Optional `vl_embeds_uncond` `[B, S', vl_width]` for classifier-free guidance: the backbone's
     /// tokens for an empty instruction. `(data, S')`.
-    pub vl_uncond: Option<(Vec<f32>, usize)>,
+    pub vl_uncond: Option<(Cow<'a, [f32]>, usize)>,
     /// Optional `vl_attention_mask` `[B, S]`: which VL tokens are real (false: padding).
     pub vl_attention_mask: Option<Vec<bool>>,
     /// Optional `image_mask` `[B, S]`: which VL tokens are image tokens (GR00T-N1.6/N1.7).
     pub image_mask: Option<Vec<bool>>,
+    /// Optional `vl_attention_mask_uncond` `[B, S']`: the mask of `vl_embeds_uncond` (CFG).
+    pub vl_attention_mask_uncond: Option<Vec<bool>>,
+    /// Optional `image_mask_uncond` `[B, S']`: the image tokens of `vl_embeds_uncond` (CFG).
+    pub image_mask_uncond: Option<Vec<bool>>,
     /// SmolVLA / π0 / π0.5: the VLM prefix's per-layer key/value cache (then `vl_tokens` is 0).
     pub prefix: Option<Prefix>,
     /// CFG for the prefix-KV experts: the unconditional prompt's prefix (same layers and heads,
@@ -128,15 +137,17 @@ impl Prefix {
     }
 }
 
-impl Observation {
-    /// Builds an observation, checking that the pieces agree with each other.
+impl<'a> Observation<'a> {
+    /// Builds an observation, checking that the pieces agree with each other. The float data may be
+    /// owned (`Vec<f32>`) or borrowed (`&[f32]`, read in place).
     pub fn new(
-        vl_embeds: Vec<f32>,
+        vl_embeds: impl Into<Cow<'a, [f32]>>,
         vl_shape: [usize; 3],
-        state: Vec<f32>,
+        state: impl Into<Cow<'a, [f32]>>,
         state_dim: usize,
         embodiment_id: Vec<i64>,
     ) -> Result<Self> {
+        let (vl_embeds, state) = (vl_embeds.into(), state.into());
         let [batch, vl_tokens, vl_width] = vl_shape;
         let obs = |m: String| Error::Observation(m);
         if batch == 0 || vl_tokens == 0 || vl_width == 0 {
@@ -177,6 +188,8 @@ impl Observation {
             image_mask: None,
             prefix: None,
             prefix_uncond: None,
+            vl_attention_mask_uncond: None,
+            image_mask_uncond: None,
         })
     }
 
@@ -190,13 +203,15 @@ impl Observation {
             batch,
             vl_tokens: 0,
             vl_width: 0,
-            vl_embeds: Vec::new(),
+            vl_embeds: Cow::Owned(Vec::new()),
             state_dim: 0,
-            state: Vec::new(),
+            state: Cow::Owned(Vec::new()),
             embodiment_id: vec![0; batch],
             vl_uncond: None,
             vl_attention_mask: None,
             image_mask: None,
+            vl_attention_mask_uncond: None,
+            image_mask_uncond: None,
             prefix: Some(prefix),
             prefix_uncond: None,
         })
@@ -204,7 +219,8 @@ impl Observation {
 
     /// Sets the robot state `[B, state_dim]` (π0 puts it in the expert's suffix; zero-padded to
     /// the model's `max_state_dim` at sampling).
-    pub fn with_state(mut self, state: Vec<f32>, state_dim: usize) -> Result<Self> {
+    pub fn with_state(mut self, state: impl Into<Cow<'a, [f32]>>, state_dim: usize) -> Result<Self> {
+        let state = state.into();
         if self.batch.checked_mul(state_dim) != Some(state.len()) || state_dim == 0 {
             return Err(Error::Observation(format!(
                 "state holds {} values, expected [B = {}, state_dim ≥ 1]{}",
@@ -251,27 +267,64 @@ impl Observation {
     }
 
     /// Adds a `[B, S]` mask over the VL tokens: `vl_attention_mask` (true = a real token) or
-    /// `image_mask` (true = an image token).
+    /// `image_mask` (true = an image token); or a `[B, S']` one over the unconditional tokens
+    /// (`vl_attention_mask_uncond`, `image_mask_uncond`; add those tokens first).
     pub fn with_mask(mut self, name: &str, mask: Vec<bool>) -> Result<Self> {
-        if Some(mask.len()) != self.batch.checked_mul(self.vl_tokens) {
+        let uncond = name.ends_with("_uncond");
+        let (tokens, s) = match (uncond, &self.vl_uncond) {
+            (false, _) => (self.vl_tokens, "S"),
+            (true, Some((_, su))) => (*su, "S'"),
+            (true, None) => {
+                return Err(Error::Observation(format!(
+                    "{name} is given but there is no vl_embeds_uncond it could describe"
+                )))
+            }
+        };
+        if Some(mask.len()) != self.batch.checked_mul(tokens) {
             return Err(Error::Observation(format!(
-                "{name} holds {} values, expected [B = {}, S = {}]",
+                "{name} holds {} values, expected [B = {}, {s} = {tokens}]",
                 mask.len(),
                 self.batch,
-                self.vl_tokens
             )));
         }
         match name {
             "vl_attention_mask" => self.vl_attention_mask = Some(mask),
             "image_mask" => self.image_mask = Some(mask),
+            "vl_attention_mask_uncond" => self.vl_attention_mask_uncond = Some(mask),
+            "image_mask_uncond" => self.image_mask_uncond = Some(mask),
             other => return Err(Error::Observation(format!("internal: unknown mask `{other}`"))),
         }
         Ok(self)
     }
 
-    /// What needs no model: every value finite. (Shapes agree by construction.)
+    /// What needs no model: every value finite, and the masks' sizes (the constructors check them;
+    /// the fields are public).
     pub fn validate(&self) -> Result<()> {
-        let mut sets = vec![("vl_embeds", &self.vl_embeds), ("state", &self.state)];
+        let su = self.vl_uncond.as_ref().map(|u| u.1);
+        for (name, m, tokens) in [
+            ("vl_attention_mask", &self.vl_attention_mask, Some(self.vl_tokens)),
+            ("image_mask", &self.image_mask, Some(self.vl_tokens)),
+            ("vl_attention_mask_uncond", &self.vl_attention_mask_uncond, su),
+            ("image_mask_uncond", &self.image_mask_uncond, su),
+        ] {
+            let Some(m) = m else { continue };
+            match tokens {
+                Some(s) if Some(m.len()) == self.batch.checked_mul(s) => {}
+                Some(s) => {
+                    return Err(Error::Observation(format!(
+                        "{name} holds {} values, expected [B = {}, {s}]",
+                        m.len(),
+                        self.batch
+                    )))
+                }
+                None => {
+                    return Err(Error::Observation(format!(
+                        "{name} is given but there is no vl_embeds_uncond it could describe"
+                    )))
+                }
+            }
+        }
+        let mut sets: Vec<(&str, &[f32])> = vec![("vl_embeds", &self.vl_embeds), ("state", &self.state)];
         if let Some((u, _)) = &self.vl_uncond {
             sets.push(("vl_embeds_uncond", u));
         }
@@ -293,8 +346,9 @@ impl Observation {
         Ok(())
     }
 
-    /// Adds unconditional VL tokens `[B, S', vl_width]` (for `cfg`).
-    pub fn with_uncond(mut self, vl_uncond: Vec<f32>, tokens: usize) -> Result<Self> {
+    /// Adds unconditional VL tokens `[B, S', vl_width]` (for `cfg`), owned or borrowed.
+    pub fn with_uncond(mut self, vl_uncond: impl Into<Cow<'a, [f32]>>, tokens: usize) -> Result<Self> {
+        let vl_uncond = vl_uncond.into();
         let need = self.batch.checked_mul(tokens).and_then(|n| n.checked_mul(self.vl_width));
         if tokens == 0 || need != Some(vl_uncond.len()) {
             return Err(Error::Observation(format!(
@@ -305,15 +359,16 @@ impl Observation {
             )));
         }
         self.vl_uncond = Some((vl_uncond, tokens));
+        // Masks of replaced unconditional tokens no longer describe them.
+        self.vl_attention_mask_uncond = None;
+        self.image_mask_uncond = None;
         Ok(self)
     }
 
-    /// Reads a GR00T observation (`vl_embeds` [B, S, D], `state` [B, state_dim] and
-    /// `embodiment_id` [B] (i64 or i32), optional masks and `vl_embeds_uncond`) or, when the file
-    /// holds `prefix_keys`, a prefix-KV expert's ([`Observation::from_prefix`]: `prefix_keys`,
-    /// `prefix_values` [L, B, P, G, d], `prefix_mask` [B, P] bool/u8/i32/i64, optional `state`
-    /// [B, state_dim] and `prefix_{keys,values,mask}_uncond`).
-    pub fn from_file(path: &Path) -> Result<Self> {
+    /// Reads `vl_embeds` [B, S, D], `state` [B, state_dim] and `embodiment_id` [B] (i64 or i32), and
+    /// the optional `vl_embeds_uncond` [B, S', D], `vl_attention_mask`, `image_mask` [B, S] and
+    /// `vl_attention_mask_uncond`, `image_mask_uncond` [B, S'] (bool, u8, i32 or i64; nonzero = true).
+    pub fn from_file(path: &Path) -> Result<Observation<'static>> {
         let bytes = crate::io::read_input(path)?;
         let st = parse(path, &bytes)?;
         if st.names().contains(&"prefix_keys") {
@@ -350,7 +405,16 @@ impl Observation {
         }
         for name in ["vl_attention_mask", "image_mask"] {
             if st.names().contains(&name) {
-                let m = bool_tensor(path, &st, name, [vs[0], vs[1]])?;
+                let m = mask_tensor(path, &st, name, [vs[0], vs[1]], "B, S of vl_embeds")?;
+                obs = obs.with_mask(name, m)?;
+            }
+        }
+        for name in ["vl_attention_mask_uncond", "image_mask_uncond"] {
+            if st.names().contains(&name) {
+                let Some(su) = obs.vl_uncond.as_ref().map(|u| u.1) else {
+                    return Err(Error::tensor(path, name, "is given but the file has no vl_embeds_uncond"));
+                };
+                let m = mask_tensor(path, &st, name, [vs[0], su], "B, S' of vl_embeds_uncond")?;
                 obs = obs.with_mask(name, m)?;
             }
         }
@@ -395,14 +459,15 @@ impl Observation {
         if let Some((u, s)) = &self.vl_uncond {
             ts.push(("vl_embeds_uncond", Dtype::F32, vec![self.batch, *s, self.vl_width], f32_bytes(u)));
         }
-        for (name, m) in [("vl_attention_mask", &self.vl_attention_mask), ("image_mask", &self.image_mask)] {
+        let su = self.vl_uncond.as_ref().map_or(0, |u| u.1);
+        for (name, m, s) in [
+            ("vl_attention_mask", &self.vl_attention_mask, self.vl_tokens),
+            ("image_mask", &self.image_mask, self.vl_tokens),
+            ("vl_attention_mask_uncond", &self.vl_attention_mask_uncond, su),
+            ("image_mask_uncond", &self.image_mask_uncond, su),
+        ] {
             if let Some(m) = m {
-                ts.push((
-                    name,
-                    Dtype::U8,
-                    vec![self.batch, self.vl_tokens],
-                    m.iter().map(|&b| b as u8).collect(),
-                ));
+                ts.push((name, Dtype::U8, vec![self.batch, s], m.iter().map(|&b| b as u8).collect()));
             }
         }
         write_tensors(path, ts)
@@ -413,7 +478,7 @@ impl Observation {
 type PrefixParts = (Vec<f32>, Vec<f32>, [usize; 5], Vec<bool>);
 
 /// The prefix-KV experts' observation file (see [`Observation::from_file`]).
-fn prefix_from_file(path: &Path, st: &SafeTensors) -> Result<Observation> {
+fn prefix_from_file(path: &Path, st: &SafeTensors) -> Result<Observation<'static>> {
     for gr00t in ["vl_embeds", "vl_embeds_uncond", "embodiment_id", "vl_attention_mask", "image_mask"] {
         if st.names().contains(&gr00t) {
             return Err(Error::tensor(
@@ -560,11 +625,6 @@ fn int_tensor(path: &Path, st: &SafeTensors, name: &str) -> Result<Vec<i64>> {
         }
         other => Err(Error::tensor(path, name, format!("unsupported dtype {other:?} (expected I64 or I32)"))),
     }
-}
-
-/// A `[B, S]` mask of bool, u8 or i64 (non-zero = true).
-fn bool_tensor(path: &Path, st: &SafeTensors, name: &str, shape: [usize; 2]) -> Result<Vec<bool>> {
-    mask_tensor(path, st, name, shape, "B, S of vl_embeds")
 }
 
 /// A 2-D mask of bool, u8, i32 or i64 (non-zero = true) of `shape`, described as `what`.

@@ -221,11 +221,68 @@ fn bench_json_lines() {
         assert_eq!(l["batch"], 1);
         assert_eq!(l["vl_tokens"], 5);
         assert!(l["device"].as_str().unwrap().starts_with("cpu"));
+        assert_eq!(l["precision"], "f32");
         assert!(
             l["p50_ms"].as_f64().unwrap() > 0.0
                 && l["p95_ms"].as_f64().unwrap() >= l["p50_ms"].as_f64().unwrap()
         );
     }
+}
+
+#[test]
+fn precision_flags() {
+    let tmp = tempfile::tempdir().unwrap();
+    let c = cases().into_iter().find(|c| c.name == "acg_b1").unwrap();
+    let out = tmp.path().join("bf16.safetensors");
+    let (obs, noise) = (fixtures().join("obs_b1.safetensors"), fixtures().join("noise_b1.safetensors"));
+    let m = model_dir("f32");
+    let run = |device: &str, precision: &str| {
+        acg(&[
+            "sample",
+            "--model",
+            s(&m),
+            "--input",
+            s(&obs),
+            "--noise",
+            s(&noise),
+            "--out",
+            s(&out),
+            "--device",
+            device,
+            "--precision",
+            precision,
+        ])
+    };
+    // bf16 on the CPU: close to PyTorch f32, but not its f32 result.
+    let o = run("cpu", "bf16");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = rel_l2(&read_actions(&out).0, &c.expected);
+    assert!(err <= 5e-3 && err > 1e-6, "bf16 rel L2 {err:e}");
+    // Each backend's 16-bit format named for the other backend is an error, not a silent f32 run.
+    assert_one_line_error(&run("gpu", "bf16"), &["precision bf16", "CPU", "f16"]);
+    assert_one_line_error(&run("cpu", "f16"), &["precision f16", "GPU", "bf16"]);
+    assert_one_line_error(&run("cpu", "int8"), &["int8", "f32", "bf16"]);
+    // The bench reports the precision.
+    let o = acg(&[
+        "bench",
+        "--synthetic",
+        "tiny",
+        "--steps",
+        "2",
+        "--vl-tokens",
+        "5",
+        "--reps",
+        "1",
+        "--json",
+        "--guidance",
+        "vanilla",
+        "--precision",
+        "bf16",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let l: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).trim()).unwrap();
+    assert_eq!(l["precision"], "bf16");
+    assert!(l["device"].as_str().unwrap().contains("bf16"), "{l}");
 }
 
 #[test]
@@ -686,4 +743,94 @@ fn recommended_settings_are_every_commands_default() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(stdout(&o).contains("acg s=2.5 [5]"), "{}", stdout(&o));
+}
+
+/// GR00T-N1.5/N1.6/N1.7 through the CLI: `info` names the variant and its pieces; `sample` reads an
+/// OBS file with masks (and `_uncond` masks for cfg), on the Isaac-GR00T and LeRobot layouts, and
+/// matches the upstream head; a missing mask is one clear line.
+#[test]
+fn variants_through_the_cli() {
+    let info = |dir: &Path| {
+        let o = acg(&["info", "--model", s(dir)]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    let t = info(&common::variant_fixtures("n1_5").join("lerobot"));
+    for p in [
+        "GR00T-N1.5",
+        "LeRobot saved policy",
+        "_groot_model.action_head.",
+        "4 future tokens",
+        "2 blocks, 2 heads × 10",
+    ] {
+        assert!(t.contains(p), "info lacks `{p}`:\n{t}");
+    }
+    let t = info(&common::variant_fixtures("n1_7").join("f32"));
+    for p in [
+        "GR00T-N1.7",
+        "non-image tokens: blocks [0, 4, 8]",
+        "image tokens: blocks [2, 6, 10]",
+        "need vl_attention_mask and image_mask",
+        "blocks [5, 7] (the engine's defaults)",
+    ] {
+        assert!(t.contains(p), "info lacks `{p}`:\n{t}");
+    }
+    assert!(info(&common::variant_fixtures("n1_6").join("bf16")).contains("mask_token: present"));
+
+    let tmp = tempfile::tempdir().unwrap();
+    for (v, case, model, extra) in [
+        ("n1_6", "masked_acg", "f32", vec![]),
+        ("n1_7", "cfg_s2", "f32", vec!["--guidance", "cfg", "--scale", "2"]),
+        ("n1_7", "lerobot_acg", "lerobot", vec![]),
+        ("n1_5", "bf16_vanilla", "bf16", vec!["--guidance", "vanilla"]),
+    ] {
+        let c = common::variant_cases(v, "cases").into_iter().find(|c| c.name == case).unwrap();
+        let obs = tmp.path().join(format!("{v}_{case}_obs.safetensors"));
+        let noise = tmp.path().join(format!("{v}_{case}_noise.safetensors"));
+        let out = tmp.path().join(format!("{v}_{case}_out.safetensors"));
+        c.obs.save(&obs).unwrap();
+        let b = c.obs.batch;
+        let shape = {
+            let info = acg::checkpoint::Checkpoint::open(&common::variant_fixtures(v).join(model))
+                .unwrap()
+                .spec()
+                .info;
+            vec![b, info.horizon, info.action_dim]
+        };
+        acg::observation::write_f32(&noise, "noise", &shape, &c.noise).unwrap();
+        let dir = common::variant_fixtures(v).join(model);
+        let mut args = vec![
+            "sample",
+            "--model",
+            s(&dir),
+            "--input",
+            s(&obs),
+            "--noise",
+            s(&noise),
+            "--out",
+            s(&out),
+            "--device",
+            "cpu",
+        ];
+        args.extend(extra.iter().copied());
+        let o = acg(&args);
+        assert!(o.status.success(), "{v} {case}: {}", String::from_utf8_lossy(&o.stderr));
+        let (got, got_shape) = read_actions(&out);
+        assert_eq!(got_shape, shape);
+        let err = rel_l2(&got, &c.expected);
+        assert!(err <= 1e-4, "{v} {case}: rel L2 {err:.3e}");
+    }
+    // An N1.6 observation without image_mask.
+    let c = common::variant_cases("n1_6", "cases").into_iter().find(|c| c.name == "vanilla").unwrap();
+    let mut o = c.obs.clone();
+    o.image_mask = None;
+    let obs = tmp.path().join("nomask.safetensors");
+    o.save(&obs).unwrap();
+    let out = tmp.path().join("nomask_out.safetensors");
+    let dir = common::variant_fixtures("n1_6").join("f32");
+    assert_one_line_error(
+        &acg_quick(&["sample", "--model", s(&dir), "--input", s(&obs), "--out", s(&out), "--device", "cpu"]),
+        &["GR00T-N1.6", "`image_mask`"],
+    );
+    assert!(!out.exists());
 }

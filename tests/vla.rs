@@ -260,7 +260,11 @@ fn vlm_shards_are_never_opened() {
             expert.push((name, view));
         }
     }
-    std::fs::write(tmp.path().join("model-expert.safetensors"), safetensors::serialize(expert, None).unwrap()).unwrap();
+    std::fs::write(
+        tmp.path().join("model-expert.safetensors"),
+        safetensors::serialize(expert, None).unwrap(),
+    )
+    .unwrap();
     let index = serde_json::json!({"metadata": {}, "weight_map": map});
     std::fs::write(tmp.path().join("model.safetensors.index.json"), index.to_string()).unwrap();
     let sharded = acg::checkpoint::Checkpoint::open(tmp.path()).unwrap();

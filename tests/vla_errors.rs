@@ -210,7 +210,7 @@ fn sample_err(family: &str, obs: &Observation, opts: &SampleOptions) -> String {
     }
 }
 
-fn case_obs(family: &str, name: &str) -> Observation {
+fn case_obs(family: &str, name: &str) -> Observation<'static> {
     vla_cases(family).into_iter().find(|c| c.name == name).unwrap().obs
 }
 
@@ -229,7 +229,11 @@ fn observation_errors_name_the_tensor_and_shape() {
     assert_has(&e, &["prefix_keys", "GR00T-N1", "vl_embeds"]);
     // A prefix of another geometry (π0's into SmolVLA).
     let pi0 = case_obs("pi0", "vanilla_b2");
-    let e = sample_err("smolvla", &Observation { state: Vec::new(), state_dim: 0, ..pi0.clone() }, &vanilla);
+    let e = sample_err(
+        "smolvla",
+        &Observation { state: Vec::new().into(), state_dim: 0, ..pi0.clone() },
+        &vanilla,
+    );
     assert_has(&e, &["prefix_keys has shape [4, 2, 14, 1, 16]", "expects [L = 4, B, P, G = 2, d = 16]"]);
     // An item with no valid token.
     let mut o = obs.clone();
@@ -245,7 +249,7 @@ fn observation_errors_name_the_tensor_and_shape() {
     );
     let pi05 = case_obs("pi05", "vanilla_b2").with_state(vec![0.5; 8], 4).unwrap();
     assert_has(&sample_err("pi05", &pi05, &vanilla), &["`state` is given", "π0.5"]);
-    let no_state = Observation { state: Vec::new(), state_dim: 0, ..pi0.clone() };
+    let no_state = Observation { state: Vec::new().into(), state_dim: 0, ..pi0.clone() };
     assert_has(&sample_err("pi0", &no_state, &vanilla), &["π0 needs `state`", "state_dim ≤ 5"]);
     let wide = no_state.clone().with_state(vec![0.0; 12], 6).unwrap();
     assert_has(&sample_err("pi0", &wide, &vanilla), &["state has 6 dims", "max_state_dim 5"]);

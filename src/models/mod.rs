@@ -237,22 +237,45 @@ impl ModelConfig {
             .map_err(|msg| Error::Config { path: cfg_path(), msg })
     }
 
+    /// Recognises the family from the `config.json` at `config_path` (already parsed as `root`),
+    /// following references to other files the layout makes (LeRobot's GR00T policies take their
+    /// head config from `base_model_path`). Errors name the file they concern.
+    /// SmolVLA's and π0's side files are read from the same folder.
+    pub fn from_config_file(root: &serde_json::Value, config_path: &Path) -> Result<Self> {
+        if matches!(root.get("type").and_then(|t| t.as_str()), Some("smolvla" | "pi0" | "pi05")) {
+            return Self::from_json_in(root, config_path.parent());
+        }
+        gr00t::config::HeadConfig::from_config_file(root, config_path).map(ModelConfig::Gr00t)
+    }
+
     /// Whether a tensor (full name) belongs to the part of the checkpoint this engine runs.
     pub fn wants(&self, full_name: &str) -> bool {
         match self {
-            ModelConfig::Gr00t(_) => full_name.starts_with(gr00t::TENSOR_PREFIX),
+            ModelConfig::Gr00t(c) => full_name.starts_with(c.tensor_layout.prefix()),
             ModelConfig::SmolVla(_) => smolvla::NAMING.wants(full_name),
             ModelConfig::Pi0(c) => pi0::naming(c.arch.kind).wants(full_name),
         }
     }
 
     /// Validates the indexed tensors against the config; returns E and the full names to read, each
-    /// with the family's short name.
-    pub(crate) fn validate(&self, files: &TensorFiles) -> Result<(usize, Vec<(String, String)>)> {
+    /// with the family's short name. Sizes the config leaves to the tensors (a released base model's
+    /// resized widths) are settled here.
+    pub(crate) fn validate(&mut self, files: &TensorFiles) -> Result<(usize, Vec<(String, String)>)> {
         match self {
             ModelConfig::Gr00t(c) => gr00t::weights::validate(c, files),
             ModelConfig::SmolVla(c) => Ok((1, expert::validate(&c.arch, &smolvla::NAMING, files)?)),
             ModelConfig::Pi0(c) => Ok((1, expert::validate(&c.arch, pi0::naming(c.arch.kind), files)?)),
+        }
+    }
+
+    /// Config files besides the checkpoint's own `config.json` that the config was read from.
+    pub fn other_config_files(&self) -> Vec<std::path::PathBuf> {
+        match self {
+            ModelConfig::Gr00t(c) => match &c.base_model {
+                Some(gr00t::BaseModel::Folder(p)) => vec![p.clone()],
+                _ => Vec::new(),
+            },
+            ModelConfig::SmolVla(_) | ModelConfig::Pi0(_) => Vec::new(),
         }
     }
 
@@ -342,8 +365,12 @@ impl Recommendation {
     }
 }
 
-/// Builds the family's model on a backend, moving the weights into it.
-pub fn build<B: Backend + 'static>(be: &mut B, weights: ModelWeights) -> Result<Box<dyn ActionModel<B>>> {
+/// Builds the family's model on a backend, moving the weights into it. Models are `Send` so that a
+/// policy can be handed to another thread (the Python and C bindings do).
+pub fn build<B: Backend + 'static>(
+    be: &mut B,
+    weights: ModelWeights,
+) -> Result<Box<dyn ActionModel<B> + Send>> {
     match weights.config {
         ModelConfig::Gr00t(_) => Ok(Box::new(gr00t::Gr00tModel::new(be, weights)?)),
         ModelConfig::SmolVla(_) | ModelConfig::Pi0(_) => Ok(Box::new(expert::ExpertModel::new(be, weights)?)),
