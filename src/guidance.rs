@@ -242,7 +242,7 @@ impl Guidance {
 }
 
 /// "odd indices 1..15" for an interleaved model, else the list.
-fn describe_blocks(blocks: &[usize]) -> String {
+pub(crate) fn describe_blocks(blocks: &[usize]) -> String {
     let odd = blocks.iter().enumerate().all(|(i, &b)| b == 2 * i + 1);
     match (odd, blocks.first(), blocks.last()) {
         (true, Some(a), Some(z)) if blocks.len() > 2 => format!("odd indices {a}..{z}"),

@@ -15,14 +15,14 @@ use acg::bench::time_chunks;
 use acg::checkpoint::{expected_tensors, Checkpoint};
 use acg::device::{AnyPolicy, DeviceChoice};
 use acg::error::escape;
-use acg::eval::{check_plot_path, EvalOptions};
+use acg::eval::{check_plot_path, parse_method, EvalOptions, Method, Sweep, SweepKey, SweepSpec};
 use acg::gpu::{GpuBackend, GpuOptions, Precision};
 use acg::guidance::{parse_blocks, DEFAULT_ENSEMBLE, DEFAULT_SCALE, DEFAULT_SIGMA};
 use acg::io::{available_memory, check_output, human_bytes};
 use acg::metrics::{atv, jerk_rms};
 use acg::models::ModelConfig;
-use acg::observation::{read_noise, write_f32};
-use acg::sampler::{check_request, MAX_BATCH, MAX_STEPS};
+use acg::observation::{read_noise, read_prior, write_f32};
+use acg::sampler::{check_request, Prior, DEFAULT_PRIOR_BETA, MAX_BATCH, MAX_STEPS};
 use acg::sim::TaskSpec;
 use acg::synthetic::{random_observation, random_weights};
 use acg::{
@@ -100,19 +100,57 @@ impl GuidanceArgs {
     /// The guidances asked for, parameters defaulting to the model's recommendation.
     fn build(&self, default_kinds: &str, info: &ModelInfo) -> Result<Vec<Guidance>> {
         let list = self.guidance.as_deref().unwrap_or(default_kinds);
+        list.split(',').map(|name| self.one(name.trim().parse()?, info)).collect()
+    }
+
+    /// One kind with the parameters asked for, defaulting to the model's recommendation.
+    fn one(&self, kind: GuidanceKind, info: &ModelInfo) -> Result<Guidance> {
         let scale = self.scale.unwrap_or(info.recommended_scale.unwrap_or(DEFAULT_SCALE));
-        let blocks = match &self.blocks {
-            Some(b) => parse_blocks(b)?,
-            None => info.default_acg_blocks.clone(),
+        let blocks = match (&self.blocks, kind.uses_blocks()) {
+            (_, false) => Vec::new(),
+            (Some(b), true) => parse_blocks(b)?,
+            (None, true) => info.default_acg_blocks.clone(),
         };
         let (sigma, n) = (self.sigma.unwrap_or(DEFAULT_SIGMA), self.n.unwrap_or(DEFAULT_ENSEMBLE));
+        Ok(Guidance { kind, scale, blocks, sigma, n })
+    }
+
+    /// `eval`'s methods: guidance kinds, `selfgad` and `KIND+selfgad` (Self-GAD's prior of
+    /// strength `beta`).
+    fn methods(&self, default_kinds: &str, info: &ModelInfo, beta: f32) -> Result<Vec<Method>> {
+        let list = self.guidance.as_deref().unwrap_or(default_kinds);
         list.split(',')
             .map(|name| {
-                let kind: GuidanceKind = name.trim().parse()?;
-                let blocks = if kind.uses_blocks() { blocks.clone() } else { Vec::new() };
-                Ok(Guidance { kind, scale, blocks, sigma, n })
+                let (kind, prior) = parse_method(name)?;
+                Ok(Method { guidance: self.one(kind, info)?, prior_beta: prior.then_some(beta) })
             })
             .collect()
+    }
+}
+
+/// Self-GAD's prior for `sample`.
+#[derive(clap::Args)]
+struct PriorArgs {
+    /// Self-GAD: safetensors with `prior` [B,T,A], the previous chunk; this chunk's first T − h
+    /// actions are pulled toward its last T − h (combines with any --guidance)
+    #[arg(long)]
+    prior: Option<PathBuf>,
+    /// h, actions of the prior executed since it was sampled, 0 ≤ h < T [default: T/2]
+    #[arg(long, allow_negative_numbers = true)]
+    prior_offset: Option<usize>,
+    /// β, the pull's strength, finite and ≥ 0 [default: 0.7]
+    #[arg(long, allow_negative_numbers = true)]
+    prior_beta: Option<f32>,
+}
+
+/// A `--prior-beta` value: finite and non-negative.
+fn check_prior_beta(beta: f32) -> Result<f32> {
+    if beta.is_finite() && beta >= 0.0 {
+        Ok(beta)
+    } else {
+        Err(Error::InvalidArgument(format!(
+            "--prior-beta must be a finite non-negative number, found {beta}"
+        )))
     }
 }
 
@@ -140,6 +178,8 @@ enum Cmd {
         steps: Option<usize>,
         #[command(flatten)]
         g: GuidanceArgs,
+        #[command(flatten)]
+        prior: PriorArgs,
         #[command(flatten)]
         dev: DeviceArgs,
         /// Control period in seconds for the printed metrics (1 = per control step).
@@ -180,7 +220,7 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Closed-loop rollouts on a simulated task, one table row per guidance (chunks run open-loop).
+    /// Closed-loop rollouts on a simulated task, one table row per method (or per swept value).
     Eval {
         /// GR00T checkpoint folder (default: the built-in demo model, trained on `press`).
         #[arg(long)]
@@ -202,7 +242,20 @@ enum Cmd {
         /// Euler steps, 1..=10000 (default: the config's num_inference_timesteps).
         #[arg(long, allow_negative_numbers = true)]
         steps: Option<usize>,
-        /// Write a figure (.svg or .png) of one episode's trajectories per method and bar charts.
+        /// K: execute the first K actions of each chunk, then replan, 1..=T [default: T, the
+        /// whole chunk open-loop]; Self-GAD's offset h is K
+        #[arg(long, allow_negative_numbers = true)]
+        execute: Option<usize>,
+        /// Self-GAD's β for the selfgad methods, finite and ≥ 0 [default: 0.7]
+        #[arg(long, allow_negative_numbers = true)]
+        prior_beta: Option<f32>,
+        /// Ablation sweep of one parameter of the --guidance method (one; default acg), each value
+        /// on the same episodes: scale=1,1.5,2,3 | layers=1,2,3 (blocks counted from the first of
+        /// --blocks) | position=1,3,5 (the first block, as many as --blocks has)
+        #[arg(long)]
+        sweep: Option<String>,
+        /// Write a figure (.svg or .png): one episode's trajectories per method and bar charts, or
+        /// with --sweep success and JerkRMS against the swept value.
         #[arg(long)]
         plot: Option<PathBuf>,
         #[command(flatten)]
@@ -233,10 +286,15 @@ fn guidance_help() -> String {
 
 fn cli_command() -> clap::Command {
     let help = guidance_help();
+    let eval_help = format!(
+        "{help}\nMethods of eval's --guidance: every kind above; `selfgad` (vanilla with Self-GAD's prior: \
+         each chunk pulled toward the previous one's unexecuted actions, h = --execute K < T, β = --prior-beta); \
+         `KIND+selfgad` (e.g. acg+selfgad)."
+    );
     Cli::command()
         .mut_subcommand("sample", |c| c.after_help(help.clone()))
         .mut_subcommand("bench", |c| c.after_help(help.clone()))
-        .mut_subcommand("eval", |c| c.after_help(help.clone()))
+        .mut_subcommand("eval", |c| c.after_help(eval_help))
 }
 
 /// Mesa's Vulkan drivers complain on stderr when XDG_RUNTIME_DIR is unset (harmless, but it would
@@ -291,8 +349,8 @@ fn main() -> ExitCode {
 
 fn run(cmd: Cmd) -> Result<()> {
     match cmd {
-        Cmd::Sample { model, input, out, noise, seed, steps, g, dev, dt } => {
-            sample(&model, &input, &out, noise.as_deref(), seed, steps, &g, &dev, dt)
+        Cmd::Sample { model, input, out, noise, seed, steps, g, prior, dev, dt } => {
+            sample(&model, &input, &out, noise.as_deref(), seed, steps, &g, &prior, &dev, dt)
         }
         Cmd::Info { model } => info(&model),
         Cmd::Bench { model, synthetic, dev, g, steps, vl_tokens, batch, reps, json } => bench(
@@ -303,10 +361,24 @@ fn run(cmd: Cmd) -> Result<()> {
             &BenchSize { steps, vl_tokens, batch, reps },
             json,
         ),
-        Cmd::Eval { model, task, g, episodes, seeds, first_seed, steps, plot, dev } => {
+        Cmd::Eval {
+            model,
+            task,
+            g,
+            episodes,
+            seeds,
+            first_seed,
+            steps,
+            execute,
+            prior_beta,
+            sweep,
+            plot,
+            dev,
+        } => {
             let task = TaskSpec::by_name(&task)?;
-            let opts = EvalOptions { task, episodes, seeds, steps, first_seed };
-            eval(model.as_deref(), &g, &dev, &opts, plot.as_deref())
+            let opts = EvalOptions { task, episodes, seeds, steps, first_seed, execute };
+            let extra = EvalExtra { prior_beta, sweep: sweep.as_deref(), plot: plot.as_deref() };
+            eval(model.as_deref(), &g, &dev, &opts, &extra)
         }
         Cmd::Demo { model, dev } => demo(model.as_deref(), &dev),
     }
@@ -342,12 +414,25 @@ fn sample(
     seed: Option<u64>,
     steps: Option<usize>,
     g: &GuidanceArgs,
+    pa: &PriorArgs,
     dev: &DeviceArgs,
     dt: f64,
 ) -> Result<()> {
     if !(dt.is_finite() && dt > 0.0) {
         return Err(Error::InvalidArgument(format!("--dt must be a positive number of seconds, found {dt}")));
     }
+    if pa.prior.is_none() {
+        for (flag, given) in
+            [("--prior-offset", pa.prior_offset.is_some()), ("--prior-beta", pa.prior_beta.is_some())]
+        {
+            if given {
+                return Err(Error::InvalidArgument(format!(
+                    "{flag} needs --prior PRIOR.safetensors (Self-GAD's previous chunk)"
+                )));
+            }
+        }
+    }
+    let beta = check_prior_beta(pa.prior_beta.unwrap_or(DEFAULT_PRIOR_BETA))?;
     let dev = dev.parse(DeviceChoice::Auto)?;
     // Everything checkable against the config is checked before a device is touched.
     let ck = Checkpoint::open(model)?;
@@ -366,8 +451,35 @@ fn sample(
     if let Some(p) = noise {
         inputs.push(("the noise".into(), p.to_path_buf()));
     }
+    if let Some(p) = &pa.prior {
+        inputs.push(("the prior".into(), p.clone()));
+    }
+    let (t, a) = (spec.info.horizon, spec.info.action_dim);
+    let offset = pa.prior_offset.unwrap_or(t / 2);
+    if pa.prior.is_some() && offset >= t {
+        return Err(Error::InvalidArgument(format!(
+            "--prior-offset must be below the model's horizon T = {t} (0 ≤ h < T), found {offset}"
+        )));
+    }
     check_output("--out", out, &inputs)?;
     let obs = Observation::from_file(input)?;
+    let prior = match &pa.prior {
+        Some(p) => {
+            let (actions, shape) = read_prior(p)?;
+            let want = [obs.batch, t, a];
+            if shape != want {
+                return Err(Error::tensor(
+                    p,
+                    "prior",
+                    format!(
+                        "shape {shape:?} does not fit the observation batch and model: expected [B, T, A] = {want:?}"
+                    ),
+                ));
+            }
+            Some(Prior { actions, offset, beta })
+        }
+        None => None,
+    };
     let noise = match noise {
         Some(p) => {
             let (data, shape) = read_noise(p)?;
@@ -386,7 +498,7 @@ fn sample(
         }
         None => Noise::Seed(seed.unwrap_or(0)),
     };
-    let opts = SampleOptions { steps, guidance, ..Default::default() };
+    let opts = SampleOptions { steps, guidance, prior, ..Default::default() };
     check_request(&spec, &obs, &noise, &opts)?;
     let (mut policy, note) = load(&mut || ck.load(), &dev)?;
     let t0 = Instant::now();
@@ -403,8 +515,12 @@ fn sample(
     }
     write_f32(out, "actions", &[actions.batch, actions.horizon, actions.dim], &actions.data)?;
     print_note(note);
+    let with_prior = match &opts.prior {
+        Some(p) => format!(", Self-GAD prior h = {}, β = {}", p.offset, p.beta),
+        None => String::new(),
+    };
     println!(
-        "{} chunk(s) [{}, {}, {}] → {} ({}, {}, {} steps, {ms:.1} ms on {})",
+        "{} chunk(s) [{}, {}, {}] → {} ({}, {}{with_prior}, {} steps, {ms:.1} ms on {})",
         actions.batch,
         actions.batch,
         actions.horizon,
@@ -621,32 +737,77 @@ fn bench(
     Ok(())
 }
 
+/// `eval`'s options beyond [`EvalOptions`].
+struct EvalExtra<'a> {
+    prior_beta: Option<f32>,
+    sweep: Option<&'a str>,
+    plot: Option<&'a Path>,
+}
+
 fn eval(
     model: Option<&Path>,
     g: &GuidanceArgs,
     dev: &DeviceArgs,
     opts: &EvalOptions,
-    plot: Option<&Path>,
+    extra: &EvalExtra,
 ) -> Result<()> {
     let dev = dev.parse(DeviceChoice::Auto)?;
+    // The sweep's syntax needs no model: check it first.
+    let sweep_spec = extra.sweep.map(str::parse::<SweepSpec>).transpose()?;
+    let beta = check_prior_beta(extra.prior_beta.unwrap_or(DEFAULT_PRIOR_BETA))?;
     let dir = model.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from(DEFAULT_MODEL));
     let ck = Checkpoint::open(&dir)?;
     let spec = ck.spec();
-    let gs = g.build("vanilla,acg,incoherent", &spec.info)?;
+    let defaults = if sweep_spec.is_some() { "acg" } else { "vanilla,acg,incoherent" };
+    let methods = g.methods(defaults, &spec.info, beta)?;
+    if extra.prior_beta.is_some() && methods.iter().all(|m| m.prior_beta.is_none()) {
+        return Err(Error::InvalidArgument(
+            "--prior-beta applies to the selfgad methods, and --guidance has none (e.g. --guidance acg,acg+selfgad)"
+                .into(),
+        ));
+    }
+    let sweep = match &sweep_spec {
+        Some(ss) => {
+            if methods.len() != 1 {
+                return Err(Error::InvalidArgument(format!(
+                    "--sweep varies one method, --guidance lists {} (`{}`)",
+                    methods.len(),
+                    g.guidance.as_deref().unwrap_or_default()
+                )));
+            }
+            if ss.key == SweepKey::Scale && g.scale.is_some() {
+                return Err(Error::InvalidArgument(
+                    "--scale and --sweep scale both set the scale: give one".into(),
+                ));
+            }
+            Some(Sweep::new(ss, &methods[0], &spec.info)?)
+        }
+        None => None,
+    };
+    let methods = sweep.as_ref().map(Sweep::methods).unwrap_or(methods);
     // Everything is checked before the banner: a bad --plot found after a long run would waste it.
-    acg::eval::check(&spec, opts, &gs)?;
-    if let Some(p) = plot {
+    acg::eval::check(&spec, opts, &methods)?;
+    if let Some(p) = extra.plot {
         check_plot_path("--plot", p, &model_inputs(&ck))?;
     }
     let (mut policy, note) = load(&mut || ck.load(), &dev)?;
     print_note(note);
     eprintln!("acg eval: {} on {}", dir.display(), policy.device_name());
     let t0 = Instant::now();
-    let results = acg::eval::evaluate(&mut policy, opts, &gs, &mut |l| eprintln!("  {l}"))?;
+    let results = acg::eval::evaluate(&mut policy, opts, &methods, &mut |l| eprintln!("  {l}"))?;
     println!("model {} on {}", dir.display(), policy.device_name());
-    print!("{}", acg::eval::format_table(&results, opts));
-    if let Some(p) = plot {
-        acg::eval::write_plot(p, &results, opts.task.press_radius, 0)?;
+    match &sweep {
+        Some(sw) => print!("{}", acg::eval::sweep::format_sweep_table(sw, &results, opts)),
+        None => print!("{}", acg::eval::format_table(&results, opts)),
+    }
+    if let Some(p) = extra.plot {
+        match &sweep {
+            Some(sw) => {
+                let sub = format!("{} on {}", acg::eval::run_summary(opts), policy.device_name());
+                acg::eval::write_sweep_plot(p, sw, &results, &sub)?
+            }
+            None => acg::eval::write_plot(p, &results, opts.task.press_radius, 0)?,
+        }
         println!("figure: {}", p.display());
     }
     eprintln!("acg eval: {:.1} s", t0.elapsed().as_secs_f64());
@@ -662,9 +823,17 @@ fn demo(model: Option<&Path>, dev: &DeviceArgs) -> Result<()> {
     let spec = ck.spec();
     let info = spec.info.clone();
     let (scale, blocks) = (info.recommended_scale.unwrap_or(DEFAULT_SCALE), info.default_acg_blocks.clone());
-    let opts = EvalOptions { task: TaskSpec::press(), episodes: 10, seeds: 3, steps: None, first_seed: 0 };
+    let opts = EvalOptions {
+        task: TaskSpec::press(),
+        episodes: 10,
+        seeds: 3,
+        steps: None,
+        first_seed: 0,
+        execute: None,
+    };
     let gs =
-        [Guidance::vanilla(), Guidance::acg(scale, blocks.clone()), Guidance::incoherent(blocks.clone())];
+        [Guidance::vanilla(), Guidance::acg(scale, blocks.clone()), Guidance::incoherent(blocks.clone())]
+            .map(Method::from);
     acg::eval::check(&spec, &opts, &gs)?;
     let plot = PathBuf::from("acg-demo.svg");
     check_plot_path("the demo's figure", &plot, &model_inputs(&ck))?;

@@ -212,6 +212,22 @@ pub fn read_noise(path: &Path) -> Result<(Vec<f32>, [usize; 3])> {
     Ok((data, [s[0], s[1], s[2]]))
 }
 
+/// Reads `prior` f32 [B, T, A] (Self-GAD's previous chunk; bf16 and f16 are accepted too), every
+/// value finite.
+pub fn read_prior(path: &Path) -> Result<(Vec<f32>, [usize; 3])> {
+    let bytes = crate::io::read_input(path)?;
+    let st = parse(path, &bytes)?;
+    let (data, s) = float_tensor(path, &st, "prior", 3)?;
+    if let Some(i) = data.iter().position(|x| !x.is_finite()) {
+        return Err(Error::tensor(
+            path,
+            "prior",
+            format!("has a non-finite value {} at flat index {i}", data[i]),
+        ));
+    }
+    Ok((data, [s[0], s[1], s[2]]))
+}
+
 /// Writes one f32 tensor under `name` (e.g. `actions` [B, T, A] or `noise`).
 pub fn write_f32(path: &Path, name: &str, shape: &[usize], data: &[f32]) -> Result<()> {
     write_tensors(path, vec![(name, Dtype::F32, shape.to_vec(), f32_bytes(data))])

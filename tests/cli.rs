@@ -687,3 +687,370 @@ fn recommended_settings_are_every_commands_default() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(stdout(&o).contains("acg s=2.5 [5]"), "{}", stdout(&o));
 }
+
+// ---- issue 11: Self-GAD's prior in `sample`, receding horizon and sweeps in `eval` ----
+
+/// A prior case's observation, noise and prior as the files `sample` reads.
+fn prior_case_files(dir: &Path, c: &common::Case) -> (PathBuf, PathBuf, PathBuf) {
+    let (obs, noise, prior) =
+        (dir.join("obs.safetensors"), dir.join("noise.safetensors"), dir.join("prior.safetensors"));
+    c.obs.save(&obs).unwrap();
+    let shape = [c.obs.batch, 16, 8];
+    acg::observation::write_f32(&noise, "noise", &shape, &c.noise).unwrap();
+    acg::observation::write_f32(&prior, "prior", &shape, &c.prior.as_ref().unwrap().actions).unwrap();
+    (obs, noise, prior)
+}
+
+/// `sample --prior` gives the PyTorch reference's Self-GAD actions (vanilla + prior, ACG + prior,
+/// other h and β), with the defaults h = T/2 and β = 0.7 when the flags are left out.
+#[test]
+fn sample_with_a_prior_matches_pytorch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let all = common::prior_cases();
+    for name in ["vanilla_prior", "acg_prior", "vanilla_prior_h4_beta0p3", "acg_prior_h12_beta1p5"] {
+        let c = all.iter().find(|c| c.name == name).unwrap();
+        let (obs, noise, prior) = prior_case_files(tmp.path(), c);
+        let out = tmp.path().join(format!("{name}.safetensors"));
+        let p = c.prior.as_ref().unwrap();
+        let (steps, h, beta, scale) =
+            (c.steps.to_string(), p.offset.to_string(), p.beta.to_string(), c.guidance.scale.to_string());
+        let blocks = c.guidance.blocks.iter().map(|b| b.to_string()).collect::<Vec<_>>().join(",");
+        let m = model_dir(&c.model);
+        let mut args = with(
+            sample_args(&m, &obs, &out),
+            &["--noise", s(&noise), "--prior", s(&prior), "--steps", &steps, "--device", "cpu"],
+        );
+        args.extend(["--guidance", c.guidance.kind.name(), "--scale", &scale]);
+        if !blocks.is_empty() {
+            args.extend(["--blocks", &blocks]);
+        }
+        // The defaults are the first case's settings: leave the flags out there.
+        if name != "vanilla_prior" {
+            args.extend(["--prior-offset", &h, "--prior-beta", &beta]);
+        } else {
+            assert_eq!((p.offset, p.beta), (8, 0.7));
+        }
+        let o = acg(&args);
+        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            stdout(&o).contains(&format!("Self-GAD prior h = {}, β = {}", p.offset, p.beta)),
+            "{}",
+            stdout(&o)
+        );
+        let (got, shape) = read_actions(&out);
+        assert_eq!(shape, vec![2, 16, 8]);
+        let err = rel_l2(&got, &c.expected);
+        assert!(err <= 1e-4, "{name}: relative L2 {err:.2e}");
+    }
+}
+
+/// Every bad prior, and every prior flag that does not fit, is one line naming the problem, before
+/// anything is written or printed.
+#[cfg(unix)]
+#[test]
+fn bad_priors_are_one_line_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = tmp.path();
+    let c = common::prior_cases().into_iter().find(|c| c.name == "vanilla_prior").unwrap();
+    let (obs, noise, prior) = prior_case_files(t, &c);
+    let out = t.join("out.safetensors");
+    let m = model_dir("f32");
+    let run = |extra: &[&str]| {
+        acg_quick(&with(
+            sample_args(&m, &obs, &out),
+            &with(vec!["--noise", s(&noise), "--device", "cpu"], extra),
+        ))
+    };
+    let write = |name: &str, tensor: &str, shape: &[usize], data: &[f32]| {
+        let p = t.join(name);
+        acg::observation::write_f32(&p, tensor, shape, data).unwrap();
+        p
+    };
+    let good = c.prior.as_ref().unwrap().actions.clone();
+    let missing = write("missing.safetensors", "noise", &[2, 16, 8], &good);
+    let b1 = write("b1.safetensors", "prior", &[1, 16, 8], &good[..128]);
+    let rank2 = write("rank2.safetensors", "prior", &[32, 8], &good[..256]);
+    let wide = write("wide.safetensors", "prior", &[2, 16, 4], &good[..128]);
+    let mut bad = good.clone();
+    bad[37] = f32::NAN;
+    let nan = write("nan.safetensors", "prior", &[2, 16, 8], &bad);
+    bad[37] = f32::NEG_INFINITY;
+    let inf = write("inf.safetensors", "prior", &[2, 16, 8], &bad);
+    let ints = t.join("ints.safetensors");
+    common::write_raw(
+        &ints,
+        r#"{"prior":{"dtype":"I64","shape":[2,16,8],"data_offsets":[0,2048]}}"#,
+        &[0u8; 2048],
+    );
+    let (fifo, dir, lp) = (t.join("fifo"), t.join("folder"), t.join("loop"));
+    mkfifo(&fifo);
+    std::fs::create_dir(&dir).unwrap();
+    std::os::unix::fs::symlink(&lp, &lp).unwrap();
+    let hard = t.join("hard.safetensors");
+    std::fs::hard_link(&prior, &hard).unwrap();
+    let before = snapshot(&[&prior]);
+    let p = s(&prior);
+    for (extra, parts) in [
+        (vec!["--prior", s(&missing)], vec!["missing.safetensors", "tensor `prior`", "missing", "noise"]),
+        (
+            vec!["--prior", s(&b1)],
+            vec!["b1.safetensors", "`prior`", "[1, 16, 8]", "expected [B, T, A] = [2, 16, 8]"],
+        ),
+        (
+            vec!["--prior", s(&rank2)],
+            vec!["rank2.safetensors", "`prior`", "expected 3 dimensions", "[32, 8]"],
+        ),
+        (
+            vec!["--prior", s(&wide)],
+            vec!["wide.safetensors", "[2, 16, 4]", "expected [B, T, A] = [2, 16, 8]"],
+        ),
+        (
+            vec!["--prior", s(&nan)],
+            vec!["nan.safetensors", "`prior`", "non-finite value NaN at flat index 37"],
+        ),
+        (vec!["--prior", s(&inf)], vec!["inf.safetensors", "non-finite value -inf at flat index 37"]),
+        (vec!["--prior", s(&ints)], vec!["ints.safetensors", "`prior`", "unsupported dtype I64"]),
+        (vec!["--prior", s(&fifo)], vec![s(&fifo), "is a FIFO"]),
+        (vec!["--prior", s(&dir)], vec![s(&dir), "is a directory"]),
+        (vec!["--prior", s(&lp)], vec![s(&lp), "symlink loop"]),
+        (vec!["--prior", s(&t.join("none.safetensors"))], vec!["none.safetensors", "No such file"]),
+        (vec!["--prior", p, "--prior-offset", "16"], vec!["--prior-offset", "below", "T = 16", "found 16"]),
+        (
+            vec!["--prior", p, "--prior-offset", max_usize()],
+            vec!["--prior-offset", "found 18446744073709551615"],
+        ),
+        (vec!["--prior", p, "--prior-offset", "-1"], vec!["--prior-offset", "-1"]),
+        (
+            vec!["--prior", p, "--prior-beta", "-1"],
+            vec!["--prior-beta must be a finite non-negative number, found -1"],
+        ),
+        (
+            vec!["--prior", p, "--prior-beta", "NaN"],
+            vec!["--prior-beta must be a finite non-negative number, found NaN"],
+        ),
+        (
+            vec!["--prior", p, "--prior-beta", "inf"],
+            vec!["--prior-beta must be a finite non-negative number, found inf"],
+        ),
+        (
+            vec!["--prior", p, "--prior-beta", "1e39"],
+            vec!["--prior-beta must be a finite non-negative number"],
+        ),
+        (vec!["--prior-offset", "4"], vec!["--prior-offset needs --prior"]),
+        (vec!["--prior-beta", "0.5"], vec!["--prior-beta needs --prior"]),
+    ] {
+        let o = run(&extra);
+        assert_one_line_error(&o, &parts);
+        assert!(o.stdout.is_empty(), "{extra:?} printed: {}", stdout(&o));
+    }
+    // The prior is an input: --out may not replace it, however named.
+    for target in [&prior, &hard] {
+        let args =
+            with(sample_args(&m, &obs, target), &["--noise", s(&noise), "--prior", p, "--device", "cpu"]);
+        assert_one_line_error(&acg_quick(&args), &["would overwrite the input", "the prior"]);
+    }
+    assert!(snapshot(&[&prior]) == before, "the prior changed");
+    assert!(!out.exists(), "a failed run wrote its output");
+}
+
+fn max_usize() -> &'static str {
+    "18446744073709551615"
+}
+
+/// `eval --execute K` with the Self-GAD methods: the table says how chunks were executed and has a
+/// row per method; the figure is written.
+#[test]
+fn eval_receding_horizon_smoke() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fig = tmp.path().join("rh.svg");
+    let o = acg(&[
+        "eval",
+        "--execute",
+        "8",
+        "--guidance",
+        "vanilla,acg,selfgad,acg+selfgad",
+        "--prior-beta",
+        "0.5",
+        "--episodes",
+        "1",
+        "--seeds",
+        "1",
+        "--device",
+        "cpu",
+        "--plot",
+        s(&fig),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t = stdout(&o);
+    for p in [
+        "first 8 actions of each chunk executed",
+        "vanilla",
+        "acg s=3 [9]",
+        "selfgad β=0.5",
+        "acg s=3 [9] + selfgad β=0.5",
+    ] {
+        assert!(t.contains(p), "eval output lacks `{p}`:\n{t}");
+    }
+    assert!(std::fs::read_to_string(&fig).unwrap().contains("selfgad"));
+    // K = T is the open-loop default; every K in 1..=T runs.
+    for k in ["16", "1"] {
+        let o = acg(&[
+            "eval",
+            "--execute",
+            k,
+            "--guidance",
+            "vanilla",
+            "--episodes",
+            "1",
+            "--seeds",
+            "1",
+            "--device",
+            "cpu",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert!(stdout(&o).contains(&format!("first {k} actions")), "{}", stdout(&o));
+    }
+}
+
+/// Each sweep kind runs its values on the same episodes, prints one row per value and the
+/// reference, and draws the figure (SVG and PNG).
+#[test]
+fn eval_sweep_smoke() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (sweep, fig, extra, rows) in [
+        ("scale=1,2.5", "scale.svg", vec![], vec!["acg s=1 [9]", "acg s=2.5 [9]"]),
+        ("layers=1,2", "layers.png", vec![], vec!["acg s=3 [9]", "acg s=3 [9, 11]"]),
+        (
+            "position=13,5",
+            "position.svg",
+            vec!["--blocks", "7,9"],
+            vec!["acg s=3 [13, 15]", "acg s=3 [5, 7]"],
+        ),
+        (
+            "scale=2",
+            "selfgad.svg",
+            vec!["--guidance", "acg+selfgad", "--execute", "8"],
+            vec!["acg s=2 [9] + selfgad β=0.7"],
+        ),
+    ] {
+        let fig = tmp.path().join(fig);
+        let mut args = vec![
+            "eval",
+            "--sweep",
+            sweep,
+            "--episodes",
+            "1",
+            "--seeds",
+            "2",
+            "--device",
+            "cpu",
+            "--plot",
+            s(&fig),
+        ];
+        args.extend(extra);
+        let o = acg(&args);
+        assert!(o.status.success(), "{sweep}: {}", String::from_utf8_lossy(&o.stderr));
+        let t = stdout(&o);
+        let key = sweep.split('=').next().unwrap();
+        assert!(t.contains("sweep: ") && t.contains(key), "{t}");
+        for r in rows {
+            assert!(t.lines().any(|l| l.contains(r)), "{sweep}: no row `{r}`:\n{t}");
+        }
+        let reference = if sweep == "scale=2" { "selfgad β=0.7" } else { "vanilla" };
+        assert!(t.lines().any(|l| l.starts_with("ref") && l.contains(reference)), "{t}");
+        let bytes = std::fs::read(&fig).unwrap();
+        if fig.extension().unwrap() == "png" {
+            assert_eq!(&bytes[..4], b"\x89PNG");
+        } else {
+            let svg = String::from_utf8(bytes).unwrap();
+            assert!(svg.starts_with("<svg") && svg.contains("JerkRMS") && svg.contains("success"), "{sweep}");
+        }
+    }
+}
+
+/// The new eval flags' errors: one line each, before any output (K, Self-GAD's needs, every sweep
+/// spec the model cannot run).
+#[test]
+fn eval_flag_errors_are_one_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let txt = tmp.path().join("fig.txt");
+    for (extra, parts) in [
+        (vec!["--execute", "0"], vec!["--execute must be in 1..=16 (the model's horizon T), found 0"]),
+        (vec!["--execute", "17"], vec!["--execute must be in 1..=16", "found 17"]),
+        (vec!["--execute", "-2"], vec!["--execute", "-2"]),
+        (vec!["--guidance", "selfgad"], vec!["`selfgad β=0.7` needs --execute K < T = 16"]),
+        (vec!["--guidance", "acg+selfgad", "--execute", "16"], vec!["needs --execute K < T"]),
+        (vec!["--prior-beta", "0.5"], vec!["--prior-beta applies to the selfgad methods"]),
+        (
+            vec!["--guidance", "selfgad", "--execute", "8", "--prior-beta", "-1"],
+            vec!["--prior-beta must be a finite non-negative number, found -1"],
+        ),
+        (
+            vec!["--guidance", "selfgad", "--execute", "8", "--prior-beta", "inf"],
+            vec!["--prior-beta must be", "found inf"],
+        ),
+        (vec!["--guidance", "acg+selfgadx"], vec!["unknown guidance `acg+selfgadx`", "KIND+selfgad"]),
+        (vec!["--guidance", "bogus+selfgad"], vec!["unknown guidance `bogus`"]),
+        (vec!["--sweep", "scale"], vec!["--sweep `scale`", "KEY=V1,V2"]),
+        (vec!["--sweep", "depth=1,2"], vec!["unknown key `depth`", "scale, layers, position"]),
+        (vec!["--sweep", "scale="], vec!["--sweep scale: no values"]),
+        (vec!["--sweep", "scale=1,,2"], vec!["--sweep scale: empty value"]),
+        (vec!["--sweep", "scale=1,2,1.0"], vec!["--sweep scale: value 1 is listed twice"]),
+        (vec!["--sweep", "scale=1,x"], vec!["--sweep scale: value `x` is not a number"]),
+        (vec!["--sweep", "scale=1,inf"], vec!["--sweep scale: value `inf` is not finite"]),
+        (vec!["--sweep", "scale=1e39"], vec!["is not finite"]),
+        (vec!["--sweep", "layers=1,2.5"], vec!["--sweep layers: value `2.5` is not a non-negative integer"]),
+        (vec!["--sweep", "layers=0,1"], vec!["--sweep layers: value 0"]),
+        (vec!["--sweep", "layers=2,2"], vec!["value 2 is listed twice"]),
+        (vec!["--sweep", "layers=1,5"], vec!["5 self-attention blocks from block 9", "at most 4"]),
+        (
+            vec!["--sweep", "layers=8", "--blocks", "3"],
+            vec!["8 self-attention blocks from block 3", "at most 7"],
+        ),
+        (vec!["--sweep", "position=8"], vec!["block 8 is not a self-attention block", "odd indices 1..15"]),
+        (vec!["--sweep", "position=16"], vec!["block 16 is out of range", "16 blocks"]),
+        (vec!["--sweep", "position=-1"], vec!["`-1` is not a non-negative integer"]),
+        (
+            vec!["--sweep", "position=13", "--blocks", "7,9,11"],
+            vec!["3 consecutive self-attention blocks from block 13"],
+        ),
+        (vec!["--sweep", "layers=1", "--blocks", "8"], vec!["block 8", "cross-attention"]),
+        (vec!["--sweep", "scale=1,2", "--scale", "2"], vec!["--scale and --sweep scale"]),
+        (
+            vec!["--sweep", "scale=1,2", "--guidance", "vanilla,acg"],
+            vec!["--sweep varies one method", "lists 2"],
+        ),
+        (
+            vec!["--sweep", "position=1", "--guidance", "wng"],
+            vec!["--sweep position does not apply to `wng s=3 [9]`"],
+        ),
+        (
+            vec!["--sweep", "scale=2", "--guidance", "selfgad", "--execute", "8"],
+            vec!["--sweep scale does not apply to `selfgad β=0.7`"],
+        ),
+        (vec!["--sweep", "scale=2", "--guidance", "acg+selfgad"], vec!["needs --execute K < T"]),
+        (vec!["--sweep", "scale=2", "--plot", s(&txt)], vec!["unknown figure format `txt`"]),
+    ] {
+        let o = acg_quick(&with(vec!["eval", "--episodes", "1", "--seeds", "1"], &extra));
+        assert_one_line_error(&o, &parts);
+        assert!(o.stdout.is_empty(), "{extra:?}: {}", stdout(&o));
+    }
+    let many: Vec<String> = (1..=64).map(|v| v.to_string()).collect();
+    let o = acg_quick(&["eval", "--sweep", &format!("scale={}", many.join(","))]);
+    assert_one_line_error(&o, &["--sweep scale: 64 values, at most 63"]);
+}
+
+/// The help of `sample` and `eval` names the new flags and methods.
+#[test]
+fn help_lists_the_prior_and_sweep_options() {
+    let t = stdout(&acg_quick(&["sample", "--help"]));
+    for flag in ["--prior ", "--prior-offset", "--prior-beta"] {
+        assert!(t.contains(flag), "`acg sample --help` lacks {flag}:\n{t}");
+    }
+    let t = stdout(&acg_quick(&["eval", "--help"]));
+    for p in
+        ["--execute", "--prior-beta", "--sweep", "selfgad", "KIND+selfgad", "scale=", "layers=", "position="]
+    {
+        assert!(t.contains(p), "`acg eval --help` lacks {p}:\n{t}");
+    }
+}

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use acg::checkpoint::Checkpoint;
 use acg::device::AnyPolicy;
-use acg::eval::{evaluate, format_table, write_plot, EvalOptions};
+use acg::eval::{evaluate, format_table, write_plot, EvalOptions, Method, Sweep, SweepSpec};
 use acg::sim::{encode_observation, expert_plan, Env, ExpertNoise, Outcome, TaskSpec, STATE_DIM};
 use acg::Guidance;
 
@@ -133,10 +133,17 @@ fn eval_smoke_vanilla() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo-model");
     let weights = Checkpoint::open(&dir).unwrap().load().unwrap();
     let mut policy = AnyPolicy::Cpu(acg::Policy::new(acg::cpu::CpuBackend::new(), weights).unwrap());
-    let opts = EvalOptions { task: TaskSpec::press(), episodes: 2, seeds: 1, steps: None, first_seed: 0 };
+    let opts = EvalOptions {
+        task: TaskSpec::press(),
+        episodes: 2,
+        seeds: 1,
+        steps: None,
+        first_seed: 0,
+        execute: None,
+    };
     let mut lines = Vec::new();
-    let res =
-        evaluate(&mut policy, &opts, &[Guidance::vanilla()], &mut |l| lines.push(l.to_string())).unwrap();
+    let vanilla = [Method::from(Guidance::vanilla())];
+    let res = evaluate(&mut policy, &opts, &vanilla, &mut |l| lines.push(l.to_string())).unwrap();
     assert_eq!(res.len(), 1);
     assert_eq!(res[0].episodes[0].len(), 2);
     assert!(res[0].atv().is_finite() && res[0].jerk_rms().is_finite() && res[0].latency_ms() > 0.0);
@@ -144,7 +151,7 @@ fn eval_smoke_vanilla() {
     assert!((0.0..=100.0).contains(&m) && sd == 0.0);
     assert_eq!(lines.len(), 1, "{lines:?}");
     // Same scenes and noise: the same rollouts.
-    let again = evaluate(&mut policy, &opts, &[Guidance::vanilla()], &mut |_| {}).unwrap();
+    let again = evaluate(&mut policy, &opts, &vanilla, &mut |_| {}).unwrap();
     assert_eq!(again[0].episodes[0][1].trajectory, res[0].episodes[0][1].trajectory);
     let table = format_table(&res, &opts);
     assert!(table.contains("vanilla") && table.contains("success %"), "{table}");
@@ -156,4 +163,86 @@ fn eval_smoke_vanilla() {
     write_plot(&png, &res, opts.task.press_radius, 0).unwrap();
     assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
     assert!(write_plot(&tmp.path().join("eval.jpg"), &res, 0.04, 0).is_err());
+}
+
+fn demo_policy() -> AnyPolicy {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo-model");
+    let weights = Checkpoint::open(&dir).unwrap().load().unwrap();
+    AnyPolicy::Cpu(acg::Policy::new(acg::cpu::CpuBackend::new(), weights).unwrap())
+}
+
+/// Receding horizon in the library: K actions per chunk, so ⌈steps / K⌉ chunks per episode; Self-GAD
+/// has no prior on the first chunk (its first K commands are vanilla's exactly: same scene, same
+/// noise) and pulls every later chunk (the episode then differs).
+#[test]
+fn evaluate_receding_horizon_with_selfgad() {
+    let mut policy = demo_policy();
+    let opts = EvalOptions {
+        task: TaskSpec::press(),
+        episodes: 2,
+        seeds: 1,
+        steps: None,
+        first_seed: 0,
+        execute: Some(8),
+    };
+    let methods = [Method::from(Guidance::vanilla()), Method::selfgad()];
+    let res = evaluate(&mut policy, &opts, &methods, &mut |_| {}).unwrap();
+    for r in &res {
+        for e in &r.episodes[0] {
+            assert_eq!(e.chunk_ms.len(), e.steps.div_ceil(8), "{}: {} steps", r.label(), e.steps);
+            assert_eq!(e.commands.len(), e.steps);
+        }
+    }
+    for ep in 0..2 {
+        let (v, g) = (&res[0].episodes[0][ep], &res[1].episodes[0][ep]);
+        assert_eq!(v.commands[..8], g.commands[..8], "episode {ep}: the first chunk has no prior");
+        assert_ne!(v.commands, g.commands, "episode {ep}: the prior changed nothing");
+    }
+    let table = format_table(&res, &opts);
+    assert!(
+        table.contains("first 8 actions of each chunk executed") && table.contains("selfgad β=0.7"),
+        "{table}"
+    );
+    // K = T is the open-loop default, exactly.
+    let open = EvalOptions { execute: None, ..opts.clone() };
+    let full = EvalOptions { execute: Some(16), ..opts };
+    let a = evaluate(&mut policy, &open, &methods[..1], &mut |_| {}).unwrap();
+    let b = evaluate(&mut policy, &full, &methods[..1], &mut |_| {}).unwrap();
+    assert_eq!(a[0].episodes[0][1].commands, b[0].episodes[0][1].commands);
+}
+
+/// The sweeps build the blocks the paper varies, on the demo model (recommended ACG: s = 3, [9]).
+#[test]
+fn sweeps_build_the_methods_they_name() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo-model");
+    let info = Checkpoint::open(&dir).unwrap().spec().info;
+    let base = Method::from(Guidance::acg(3.0, vec![9]));
+    let blocks = |spec: &str, base: &Method| -> Vec<Vec<usize>> {
+        let sw = Sweep::new(&spec.parse::<SweepSpec>().unwrap(), base, &info).unwrap();
+        assert_eq!(sw.reference.guidance.kind, acg::GuidanceKind::Vanilla);
+        assert_eq!(sw.reference.prior_beta, base.prior_beta);
+        assert_eq!(sw.methods().len(), sw.points.len() + 1);
+        sw.points.iter().map(|p| p.method.guidance.blocks.clone()).collect()
+    };
+    assert_eq!(
+        blocks("layers=1,2,3,4", &base),
+        vec![vec![9], vec![9, 11], vec![9, 11, 13], vec![9, 11, 13, 15]]
+    );
+    assert_eq!(blocks("position=1,5,15", &base), vec![vec![1], vec![5], vec![15]]);
+    let three = Method::from(Guidance::acg(3.0, vec![7, 9, 11]));
+    assert_eq!(blocks("position=1,11", &three), vec![vec![1, 3, 5], vec![11, 13, 15]]);
+    assert_eq!(
+        blocks("layers=1,6", &Method::from(Guidance::acg(3.0, vec![5]))),
+        vec![vec![5], vec![5, 7, 9, 11, 13, 15]]
+    );
+    let sw = Sweep::new(
+        &"scale=1,1.5,6".parse().unwrap(),
+        &Method::with_prior(Guidance::acg(3.0, vec![9]), 0.7),
+        &info,
+    )
+    .unwrap();
+    let scales: Vec<f32> = sw.points.iter().map(|p| p.method.guidance.scale).collect();
+    assert_eq!(scales, [1.0, 1.5, 6.0]);
+    assert!(sw.points.iter().all(|p| p.method.guidance.blocks == [9] && p.method.prior_beta == Some(0.7)));
+    assert_eq!(sw.reference.label(), "selfgad β=0.7");
 }

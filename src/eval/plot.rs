@@ -1,12 +1,14 @@
-//! The evaluation figure (SVG or PNG, with `plotters`): one episode's end-effector trajectory per method
-//! side by side, coloured by time, over the buttons; below, bar charts of success and JerkRMS.
+//! The evaluation figures (SVG or PNG, with `plotters`): one episode's end-effector trajectory per
+//! method side by side, coloured by time, over the buttons, with bar charts of success and JerkRMS
+//! below ([`write_plot`]); and a sweep's success and JerkRMS against the swept value
+//! ([`write_sweep_plot`]).
 
 use std::path::Path;
 
 use plotters::coord::ranged1d::SegmentValue;
 use plotters::prelude::*;
 
-use super::MethodResult;
+use super::{MethodResult, Sweep};
 use crate::error::{Error, Result};
 use crate::sim::Outcome;
 
@@ -47,6 +49,15 @@ fn short(o: Outcome) -> String {
 /// The figure's font: DejaVu Sans, see assets/fonts/DejaVu-LICENSE.
 static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 
+/// Text is laid out with [`FONT`] in both formats (and rasterised with it in PNGs).
+fn register_font() {
+    static REGISTER: std::sync::Once = std::sync::Once::new();
+    REGISTER.call_once(|| {
+        // The font is compiled in and known good; a failure would only lose the text.
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    });
+}
+
 /// The figure's format from a file name: `svg` or `png` (checked before an evaluation runs).
 fn format_of(path: &Path) -> Result<&'static str> {
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
@@ -80,12 +91,7 @@ pub fn write_plot(path: &Path, results: &[MethodResult], press_radius: f64, epis
     let panel = 320u32;
     let w = (panel * ran.len() as u32).max(960);
     let h = 30 + panel + 40 + 300;
-    // Text is laid out with this font in both formats (and rasterised with it in PNGs).
-    static REGISTER: std::sync::Once = std::sync::Once::new();
-    REGISTER.call_once(|| {
-        // The font is compiled in and known good; a failure would only lose the text.
-        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
-    });
+    register_font();
     if format == "svg" {
         let mut svg = String::new();
         draw(
@@ -238,5 +244,135 @@ fn draw<DB: DrawingBackend>(
         }
     }
     root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
+/// Writes a sweep's figure (atomically; `.svg` or `.png` by the file name): success % (mean ± std
+/// over seeds) and JerkRMS (mean ± std over seeds of each seed's mean) against the swept value,
+/// with the reference method as a dashed line. `results` are [`Sweep::methods`]' in order;
+/// `subtitle` says what ran (episodes, seeds, task).
+pub fn write_sweep_plot(path: &Path, sweep: &Sweep, results: &[MethodResult], subtitle: &str) -> Result<()> {
+    let format = format_of(path)?;
+    if results.len() != sweep.points.len() + 1 {
+        return Err(Error::InvalidArgument(format!(
+            "internal: a sweep of {} values needs {} results, found {}",
+            sweep.points.len(),
+            sweep.points.len() + 1,
+            results.len()
+        )));
+    }
+    let err = |e: String| Error::InvalidArgument(format!("--plot {}: {e}", crate::error::shown(path)));
+    let (w, h) = (1000u32, 450u32);
+    register_font();
+    if format == "svg" {
+        let mut svg = String::new();
+        draw_sweep(SVGBackend::with_string(&mut svg, (w, h)).into_drawing_area(), sweep, results, subtitle)
+            .map_err(err)?;
+        crate::io::write_atomic(path, svg.as_bytes())
+    } else {
+        crate::io::write_atomic_with(path, |tmp| {
+            draw_sweep(BitMapBackend::new(tmp, (w, h)).into_drawing_area(), sweep, results, subtitle)
+                .map_err(err)
+        })
+    }
+}
+
+fn draw_sweep<DB: DrawingBackend>(
+    root: DrawingArea<DB, plotters::coord::Shift>,
+    sweep: &Sweep,
+    results: &[MethodResult],
+    subtitle: &str,
+) -> std::result::Result<(), String> {
+    let e = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
+    let (line, grey) = (RGBColor(31, 119, 180), RGBColor(120, 120, 120));
+    root.fill(&WHITE).map_err(e)?;
+    let (band, rest) = root.split_vertically(66);
+    let text = |size: u32| ("sans-serif", size).into_text_style(&band);
+    band.draw_text(&format!("Sweep: {}", sweep.describe()), &text(16), (10, 6)).map_err(e)?;
+    band.draw_text(subtitle, &text(13), (10, 27)).map_err(e)?;
+    // The legend, once for both panels, where it cannot hide a point.
+    band.draw(&PathElement::new(vec![(12, 54), (40, 54)], line.stroke_width(2))).map_err(e)?;
+    band.draw_text(
+        &format!("{} at each value (error bars: ± std over seeds)", sweep.swept_label()),
+        &text(13),
+        (46, 47),
+    )
+    .map_err(e)?;
+    band.draw(&PathElement::new(vec![(520, 54), (532, 54)], grey.stroke_width(2))).map_err(e)?;
+    band.draw(&PathElement::new(vec![(536, 54), (548, 54)], grey.stroke_width(2))).map_err(e)?;
+    band.draw_text(&format!("reference: {}", sweep.reference.label()), &text(13), (554, 47)).map_err(e)?;
+
+    // The values sit at x = 0, 1, …, n − 1 (evenly, in the order given), labelled with the value.
+    let n = sweep.points.len();
+    let ticks: Vec<String> = (0..n).map(|i| sweep.value_text(i)).collect();
+    let tick = |x: &f64| {
+        let i = x.round();
+        match (x - i).abs() < 1e-6 && i >= 0.0 {
+            true => ticks.get(i as usize).cloned().unwrap_or_default(),
+            false => String::new(),
+        }
+    };
+    let (points, reference) = results.split_at(n);
+    let reference = &reference[0];
+    let finite = |x: f64| if x.is_finite() { x } else { 0.0 };
+    let (x0, x1) = (-0.5, n as f64 - 0.5);
+    for (k, area) in rest.split_evenly((1, 2)).iter().enumerate() {
+        let stat = |r: &MethodResult| if k == 0 { r.success() } else { r.jerk_rms_over_seeds() };
+        let (lo, hi, caption) = if k == 0 {
+            (0.0, 105.0, "success % (mean ± std over seeds)")
+        } else {
+            let top = points
+                .iter()
+                .chain(std::iter::once(reference))
+                .map(|r| {
+                    let (m, s) = stat(r);
+                    finite(m) + finite(s)
+                })
+                .fold(1.0f64, f64::max);
+            (0.0, top * 1.1, "JerkRMS, approach phase (units/s³)")
+        };
+        let mut chart = ChartBuilder::on(area)
+            .caption(caption, ("sans-serif", 14))
+            .margin(10)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(x0..x1, lo..hi)
+            .map_err(e)?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .light_line_style(WHITE)
+            .x_labels(n)
+            .x_label_formatter(&tick)
+            .x_desc(sweep.key.axis())
+            .y_label_formatter(&|y: &f64| format!("{y:.0}"))
+            .draw()
+            .map_err(e)?;
+        let (rm, _) = stat(reference);
+        if rm.is_finite() {
+            chart
+                .draw_series(DashedLineSeries::new([(x0, rm), (x1, rm)], 12, 4, grey.stroke_width(2)))
+                .map_err(e)?;
+        }
+        let at: Vec<(f64, f64)> =
+            points.iter().enumerate().map(|(i, r)| (i as f64, finite(stat(r).0))).collect();
+        chart.draw_series(LineSeries::new(at.clone(), line.stroke_width(2))).map_err(e)?;
+        chart
+            .draw_series(points.iter().enumerate().map(|(i, r)| {
+                let (m, s) = stat(r);
+                let (m, s) = (finite(m), finite(s));
+                ErrorBar::new_vertical(
+                    i as f64,
+                    (m - s).max(lo),
+                    m,
+                    (m + s).min(hi),
+                    line.stroke_width(2),
+                    10,
+                )
+            }))
+            .map_err(e)?;
+        chart.draw_series(at.iter().map(|p| Circle::new(*p, 4, line.filled()))).map_err(e)?;
+    }
+    root.present().map_err(e)?;
     Ok(())
 }
