@@ -106,11 +106,12 @@ impl GuidanceArgs {
     /// One kind with the parameters asked for, defaulting to the model's recommendation.
     fn one(&self, kind: GuidanceKind, info: &ModelInfo) -> Result<Guidance> {
         let scale = self.scale.unwrap_or(info.recommended_scale.unwrap_or(DEFAULT_SCALE));
-        let blocks = match (&self.blocks, kind.uses_blocks()) {
-            (_, false) => Vec::new(),
-            (Some(b), true) => parse_blocks(b)?,
-            (None, true) => info.default_acg_blocks.clone(),
+        // --blocks is parsed whatever the kind, so a malformed list is an error even where unused.
+        let blocks = match &self.blocks {
+            Some(b) => parse_blocks(b)?,
+            None => info.default_acg_blocks.clone(),
         };
+        let blocks = if kind.uses_blocks() { blocks } else { Vec::new() };
         let (sigma, n) = (self.sigma.unwrap_or(DEFAULT_SIGMA), self.n.unwrap_or(DEFAULT_ENSEMBLE));
         Ok(Guidance { kind, scale, blocks, sigma, n })
     }
