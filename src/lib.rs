@@ -27,6 +27,7 @@ pub mod filter;
 pub mod gpu;
 pub mod guidance;
 pub mod io;
+pub mod limits;
 pub mod metrics;
 pub mod models;
 pub mod observation;

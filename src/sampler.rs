@@ -23,8 +23,7 @@ use crate::guidance::{Guidance, GuidanceKind};
 use crate::models::{build, ActionModel, EvalPlan, ModelInfo, ModelSpec, ModelWeights, Stream};
 use crate::observation::Observation;
 
-/// Most Euler steps a chunk takes (the configs' own bound on `num_inference_timesteps`).
-pub const MAX_STEPS: usize = 10_000;
+pub use crate::limits::MAX_STEPS;
 /// Most rows one chunk runs at once: observation items × ensemble draws.
 pub const MAX_BATCH: usize = 4096;
 

@@ -867,7 +867,11 @@ fn sample_with_a_prior_matches_pytorch() {
             sample_args(&m, &obs, &out),
             &["--noise", s(&noise), "--prior", s(&prior), "--steps", &steps, "--device", "cpu"],
         );
-        args.extend(["--guidance", c.guidance.kind.name(), "--scale", &scale]);
+        args.extend(["--guidance", c.guidance.kind.name()]);
+        // A parameter the kind does not use is an error (Guidance::resolve).
+        if c.guidance.kind.uses_scale() {
+            args.extend(["--scale", &scale]);
+        }
         if !blocks.is_empty() {
             args.extend(["--blocks", &blocks]);
         }

@@ -181,7 +181,11 @@ fn cli_samples_prefix_observations() {
             let mut args =
                 vec!["sample", "--model", model.to_str().unwrap(), "--input", obs.to_str().unwrap()];
             args.extend(["--noise", noise.to_str().unwrap(), "--out", out.to_str().unwrap()]);
-            args.extend(["--guidance", c.guidance.kind.name(), "--scale", &scale, "--device", "cpu"]);
+            args.extend(["--guidance", c.guidance.kind.name(), "--device", "cpu"]);
+            // A parameter the kind does not use is an error (Guidance::resolve).
+            if c.guidance.kind.uses_scale() {
+                args.extend(["--scale", &scale]);
+            }
             if !blocks.is_empty() {
                 args.extend(["--blocks", blocks.as_str()]);
             }

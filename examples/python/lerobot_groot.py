@@ -18,12 +18,10 @@ What it shows, end to end, on a tiny random head (seconds on a CPU):
    the same actions.
 
 Variants (--variant):
-  n1    (default) LeRobot's head with `use_vlln=False` and `num_target_vision_tokens=0`: no VL
-        LayerNorm / self-attention and no future tokens, which is exactly a GR00T-N1 head. This is
-        what the engine runs today.
-  n1.5  LeRobot's head as GR00T-N1.5 checkpoints configure it (VL LayerNorm, a VL self-attention
-        stack, future tokens). It needs the engine's GR00T-N1.5 support; until that lands, acg
-        refuses the checkpoint with a clear error and this script says so and exits 3.
+  n1.5  (default) LeRobot's head as GR00T-N1.5 checkpoints configure it (LeRobot's default
+        `use_vlln=True`: the VL LayerNorm, a VL self-attention stack, future tokens).
+  n1    LeRobot's head with `use_vlln=False` and `num_target_vision_tokens=0`: no VL LayerNorm /
+        self-attention and no future tokens, which is exactly a GR00T-N1 head.
 
 Swapping it into a real fine-tune (a LeRobot `GrootPolicy`, e.g. from `lerobot-train
 --policy.type=groot`); the backbone keeps running in PyTorch, the action head runs in acg:
@@ -34,8 +32,9 @@ Swapping it into a real fine-tune (a LeRobot `GrootPolicy`, e.g. from `lerobot-t
     use_acg(policy._groot_model, "my-groot-head", guidance="acg", scale=3.0)  # ACG on
     action = policy.select_action(batch)                                      # as before
 
-(`export_checkpoint` needs the engine to support the fine-tune's head variant: N1-equivalent heads
-today, N1.5 heads — LeRobot's default `use_vlln=True` — once the engine's N1.5 support lands.)
+(The engine also opens LeRobot's saved policy folder itself — `config.json` with `"type": "groot"`
+and `_groot_model.action_head.*` tensors, see README's checkpoint section — so `export_checkpoint`
+is only needed where the head should be shipped alone.)
 
 Run:  python examples/python/lerobot_groot.py [--variant n1|n1.5] [--lerobot DIR]
 Needs torch, diffusers and transformers at LeRobot 0.4.4's pins, `acg` (pip install .) and the
@@ -258,7 +257,7 @@ def rel_l2(a, b) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--variant", choices=["n1", "n1.5"], default="n1")
+    ap.add_argument("--variant", choices=["n1", "n1.5"], default="n1.5")
     ap.add_argument("--lerobot", help="folder holding LeRobot 0.4.4's lerobot/ package")
     ap.add_argument("--out", help="checkpoint folder to write (default: a temporary one)")
     args = ap.parse_args()
@@ -275,16 +274,7 @@ def main() -> int:
     tmp = tempfile.TemporaryDirectory()
     ckpt = export_checkpoint(head, args.out or pathlib.Path(tmp.name) / "lerobot-groot-head")
     print(f"checkpoint: {ckpt} (config.json, model.safetensors)")
-    try:
-        policy = acg.Policy(ckpt, device="cpu")
-    except ValueError as e:
-        # The engine refuses heads it cannot run with a ValueError naming the variant.
-        if args.variant == "n1.5":
-            print("=" * 78)
-            print(f"SKIPPED: the engine does not run GR00T-N1.5 heads yet: {e}")
-            print("=" * 78)
-            return 3
-        raise
+    policy = acg.Policy(ckpt, device="cpu")
     print(f"acg.Policy: {policy}")
 
     # Backbone output and action input as LeRobot's GR00TN15.get_action hands them to the head.

@@ -2,6 +2,7 @@
 tools/make_fixtures.py and tools/make_baseline_fixtures.py from PyTorch), read with numpy."""
 
 import json
+import os
 import pathlib
 
 import numpy as np
@@ -63,3 +64,24 @@ def tiny_dir():
 def obs_b1():
     d = load_file(str(FIXTURES / "obs_b1.safetensors"))
     return d["vl_embeds"], d["state"], d["embodiment_id"]
+
+
+# CI sets ACG_NO_SKIPS=1: a skipped test there is a check that did not run, so it fails the session
+# (locally a skip is reported with its reason and passes).
+_skipped = []
+
+
+def pytest_runtest_logreport(report):
+    if report.skipped:
+        _skipped.append(report.nodeid)
+
+
+def pytest_collectreport(report):
+    if report.skipped:
+        _skipped.append(report.nodeid)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if os.environ.get("ACG_NO_SKIPS") == "1" and _skipped and session.exitstatus == 0:
+        print(f"\nACG_NO_SKIPS=1: {len(_skipped)} skipped: " + ", ".join(_skipped))
+        session.exitstatus = 1

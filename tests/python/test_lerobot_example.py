@@ -41,9 +41,9 @@ def test_the_example_matches_lerobots_get_action_on_an_n1_equivalent_head():
 @needs_lerobot_venv
 def test_the_example_on_lerobots_n1_5_head():
     r = run("n1.5")
-    if r.returncode == 3 and "SKIPPED" in r.stdout:
-        # The engine refused the N1.5 checkpoint; it must say that N1.5 is what it lacks.
-        assert "N1.5" in r.stdout, r.stdout
-        pytest.skip("GR00T-N1.5 head: " + next(l for l in r.stdout.splitlines() if l.startswith("SKIPPED")))
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "OK" in r.stdout
+    match = [l for l in r.stdout.splitlines() if "relative L2" in l]
+    assert len(match) == 2, r.stdout
+    assert all(" OK" in l for l in match) and "MISMATCH" not in r.stdout, r.stdout
+    assert "use_vlln=True, num_target_vision_tokens=4" in r.stdout
+    assert "ACG (s = 3.0" in r.stdout

@@ -161,7 +161,9 @@ def test_engine_samples_the_helper_obs_to_the_golden_actions(family, guidance, t
     save_file({"noise": want["noise"].contiguous()}, str(noise))
     out = tmp_path / "actions.safetensors"
     args = [str(exe), "sample", "--model", str(FIX / family / "f32"), "--input", str(obs), "--noise", str(noise),
-            "--out", str(out), "--guidance", guidance, "--scale", str(case["scale"]), "--device", "cpu"]
+            "--out", str(out), "--guidance", guidance, "--device", "cpu"]
+    if guidance != "vanilla":  # a parameter the kind does not use is an error
+        args += ["--scale", str(case["scale"])]
     r = subprocess.run(args, capture_output=True, text=True, env={**os.environ, "XDG_RUNTIME_DIR": str(tmp_path)})
     assert r.returncode == 0, r.stderr
     got = load_file(str(out))["actions"]

@@ -153,7 +153,7 @@ impl ExpertArch {
             ("chunk_size", self.horizon, 1 << 12),
             ("max_action_dim", self.action_dim, 1 << 12),
             ("max_state_dim", self.max_state_dim, 1 << 14),
-            ("steps", self.default_steps, crate::sampler::MAX_STEPS),
+            ("steps", self.default_steps, crate::limits::MAX_STEPS),
         ];
         for (k, v, max) in limits {
             if v > max {

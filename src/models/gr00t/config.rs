@@ -467,7 +467,7 @@ impl HeadConfig {
             ("max_state_dim", self.max_state_dim, 1 << 14),
             ("state_history_length", self.state_history_length, 1 << 10),
             ("max_state_dim × state_history_length", self.state_width(), 1 << 16),
-            ("num_inference_timesteps", self.num_inference_timesteps, 10_000),
+            ("num_inference_timesteps", self.num_inference_timesteps, crate::limits::MAX_STEPS),
             // Time buckets are sinusoid arguments in f32: beyond 2^20 they stop being exact.
             ("num_timestep_buckets", self.num_timestep_buckets, 1 << 20),
             ("max_seq_len", self.max_seq_len, 1 << 20),
