@@ -296,7 +296,10 @@ def main() -> int:
     torch.manual_seed(123)
     noise = torch.randn(b, cfg["action_horizon"], cfg["action_dim"]).numpy()
     torch.manual_seed(123)
-    ref = head.get_action(backbone_output, action_input)["action_pred"].numpy()
+    # LeRobot's get_action replaces backbone_output["backbone_features"] in place with the
+    # vlln + VL self-attention output (process_backbone_output): give it a copy, so that the raw
+    # backbone features stay what the engine (and the swapped call below) take.
+    ref = head.get_action(BatchFeature(data=dict(backbone_output)), action_input)["action_pred"].numpy()
 
     ours = policy.sample(vl, state, ids, noise=noise, guidance="vanilla")
     err = rel_l2(ours, ref)
