@@ -14,10 +14,10 @@ use crate::device::AnyPolicy;
 use crate::error::{Error, Result};
 use crate::guidance::{Guidance, GuidanceKind};
 use crate::metrics::{atv, jerk_rms};
-use crate::models::ModelSpec;
+use crate::models::{ModelConfig, ModelSpec};
 use crate::observation::Observation;
 use crate::sampler::{check_request, Actions, Noise, Prior, SampleOptions, DEFAULT_PRIOR_BETA};
-use crate::sim::{encode_observation, Env, Outcome, TaskSpec};
+use crate::sim::{Encoding, Env, Outcome, PrefixEncoding, TaskSpec};
 
 pub use plot::{check_plot_path, write_plot, write_sweep_plot};
 pub use sweep::{Sweep, SweepKey, SweepSpec};
@@ -173,21 +173,25 @@ impl EvalOptions {
     }
 }
 
+/// How the task encodes observations for a model of `spec`: GR00T's VL tokens at its width, or the
+/// toy VLM prefix of the prefix-KV experts (SmolVLA, π0, π0.5) at their layers, heads and RoPE.
+pub fn task_encoding(spec: &ModelSpec) -> Encoding {
+    match &spec.config {
+        ModelConfig::Gr00t(c) => Encoding::VlTokens { width: c.dit.cross_attention_dim },
+        ModelConfig::SmolVla(c) => Encoding::Prefix(PrefixEncoding::for_expert(&c.arch)),
+        ModelConfig::Pi0(c) => Encoding::Prefix(PrefixEncoding::for_expert(&c.arch)),
+    }
+}
+
 /// The observation the task encodes for a model of `spec` (the first scene of the first seed).
 fn task_observation(spec: &ModelSpec, opts: &EvalOptions) -> Result<Observation<'static>> {
-    let width = spec.config.gr00t().map(|c| c.dit.cross_attention_dim).ok_or_else(|| {
-        Error::Unsupported(format!(
-            "the {} task encodes GR00T observations; this model is {}",
-            opts.task.name, spec.info.variant
-        ))
-    })?;
     if spec.info.action_dim < 2 {
         return Err(Error::InvalidArgument(format!(
             "the model's action_dim is {}, the {} task needs 2 (x, y)",
             spec.info.action_dim, opts.task.name
         )));
     }
-    Ok(encode_observation(&Env::new(opts.task.clone(), scene_seed(opts.first_seed, 0)), width))
+    Ok(task_encoding(spec).encode(&Env::new(opts.task.clone(), scene_seed(opts.first_seed, 0))))
 }
 
 /// K, the actions executed per chunk, checked against the model's horizon T.
@@ -330,11 +334,11 @@ pub(crate) type SampleChunk<'a> = dyn FnMut(&Observation, &Noise, Option<Prior>)
 /// `execute` actions (all of them when that is the horizon), repeat until the episode ends. With
 /// `prior_beta`, every chunk after the first gets the previous chunk as Self-GAD's prior with
 /// h = `execute` (the actions of it executed since). `sample` draws a chunk for an observation, its
-/// noise and prior; `width` is the VL width the observations are encoded at.
+/// noise and prior; `encoding` is how the model observes the task.
 pub(crate) fn rollout(
     task: &TaskSpec,
     scene: u64,
-    width: usize,
+    encoding: &Encoding,
     execute: usize,
     prior_beta: Option<f32>,
     sample: &mut SampleChunk,
@@ -343,7 +347,7 @@ pub(crate) fn rollout(
     let mut chunk_ms = Vec::new();
     let mut previous: Option<Vec<f32>> = None;
     while !env.done() {
-        let obs = encode_observation(&env, width);
+        let obs = encoding.encode(&env);
         let prior = match (prior_beta, &previous) {
             (Some(beta), Some(p)) => Some(Prior { actions: p.clone(), offset: execute, beta }),
             _ => None,
@@ -394,14 +398,9 @@ pub(crate) fn run_episode(
     execute: usize,
     prior_beta: Option<f32>,
 ) -> Result<Episode> {
-    let width = policy.config().map(|c| c.dit.cross_attention_dim).ok_or_else(|| {
-        Error::Unsupported(format!(
-            "the press task encodes GR00T observations; this model is {}",
-            policy.info().variant
-        ))
-    })?;
+    let encoding = task_encoding(policy.spec());
     let mut so = opts.clone();
-    rollout(task, scene, width, execute, prior_beta, &mut |obs, noise, prior| {
+    rollout(task, scene, &encoding, execute, prior_beta, &mut |obs, noise, prior| {
         so.prior = prior;
         policy.sample(obs, noise, &so)
     })
@@ -524,23 +523,24 @@ mod tests {
             // Chunk c's row j commands (0.0001·(100·c + j), −0.8): inside the workspace for up to
             // 120 chunks and far below every button (they lie at y ≥ −0.3), so the episode runs to
             // its time-out.
-            let ep = rollout(&task, 5, 8, k, beta, &mut |obs, noise, prior| {
-                assert_eq!(obs.batch, 1);
-                if let Noise::Seed(s) = noise {
-                    seeds.push(*s);
-                }
-                let c = chunks.len();
-                let mut data = vec![0f32; t * a];
-                for j in 0..t {
-                    data[j * a] = 0.0001 * (100 * c + j) as f32;
-                    data[j * a + 1] = -0.8;
-                    data[j * a + 2] = 99.0;
-                }
-                chunks.push(data.clone());
-                priors.push(prior);
-                Ok(Actions { batch: 1, horizon: t, dim: a, data })
-            })
-            .unwrap();
+            let ep =
+                rollout(&task, 5, &Encoding::VlTokens { width: 8 }, k, beta, &mut |obs, noise, prior| {
+                    assert_eq!(obs.batch, 1);
+                    if let Noise::Seed(s) = noise {
+                        seeds.push(*s);
+                    }
+                    let c = chunks.len();
+                    let mut data = vec![0f32; t * a];
+                    for j in 0..t {
+                        data[j * a] = 0.0001 * (100 * c + j) as f32;
+                        data[j * a + 1] = -0.8;
+                        data[j * a + 2] = 99.0;
+                    }
+                    chunks.push(data.clone());
+                    priors.push(prior);
+                    Ok(Actions { batch: 1, horizon: t, dim: a, data })
+                })
+                .unwrap();
             assert_eq!(ep.outcome, Outcome::Timeout, "K = {k}");
             let steps = task.max_steps;
             assert_eq!(ep.commands.len(), steps);

@@ -260,7 +260,8 @@ enum Cmd {
     },
     /// Closed-loop rollouts on a simulated task, one table row per method (or per swept value).
     Eval {
-        /// GR00T checkpoint folder (default: the built-in demo model, trained on `press`).
+        /// Checkpoint folder: GR00T, or a LeRobot SmolVLA/π0/π0.5 policy, observing the task through
+        /// the toy VLM prefix of src/sim/encode.rs (default: the built-in demo model, trained on `press`).
         #[arg(long)]
         model: Option<PathBuf>,
         /// press | press-fine | press-easy (see docs/eval.md)

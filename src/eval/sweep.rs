@@ -237,7 +237,11 @@ impl Sweep {
 
     /// A point's value as written in tables and on the axis.
     pub fn value_text(&self, i: usize) -> String {
-        format!("{}", self.points[i].value)
+        match self.key {
+            // Scales are parsed as f32: print the f32's shortest form (1.1, not 1.100000023841858).
+            SweepKey::Scale => format!("{}", self.points[i].value as f32),
+            SweepKey::Layers | SweepKey::Position => format!("{}", self.points[i].value),
+        }
     }
 
     /// The swept method without the swept parameter: `acg [9]` for a scale sweep, `acg s=3` for

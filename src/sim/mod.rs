@@ -16,6 +16,6 @@ pub mod encode;
 pub mod expert;
 pub mod press;
 
-pub use encode::{encode_observation, STATE_DIM};
+pub use encode::{encode_observation, encode_prefix_observation, Encoding, PrefixEncoding, STATE_DIM};
 pub use expert::{expert_plan, ExpertNoise};
 pub use press::{Env, Outcome, TaskSpec};
