@@ -27,7 +27,11 @@ unconditional model.
 Writes the LeRobot saved-policy folder (config.json type smolvla, model.safetensors,
 vlm_config.json) and training.json (the run's record) to --out, and, with --acg, checks
 that the Rust engine's `acg sample` reproduces the PyTorch sampler (lerobot_vla.sample) on one
-held-out observation for vanilla, acg and incoherent (default ACG layers, s = 3).
+held-out observation for vanilla, acg and incoherent (default ACG layers, s = 3). `--check-only`
+trains nothing and runs both checks on the checkpoint already in --out:
+
+    /work/pyenv-lerobot/bin/python tools/train_demo_smolvla.py --demos /tmp/demos_smolvla.safetensors \
+        --out assets/demo-smolvla --check-only --acg target/release/acg
 """
 
 from __future__ import annotations
@@ -151,6 +155,9 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--minutes", type=float, default=0.0, help="stop after this wall time (0: no limit)")
     ap.add_argument("--acg", default=None, help="the acg binary: check the engine against PyTorch")
+    ap.add_argument("--check-only", action="store_true",
+                    help="train nothing: check the toy prefix against the Rust side's and, with --acg, "
+                         "the engine against PyTorch on the checkpoint already in --out")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
@@ -181,6 +188,10 @@ def main():
     perm = torch.randperm(n, generator=gen)
     n_val = min(1024, n // 10)
     val, tr = perm[:n_val], perm[n_val:]
+    if a.check_only:
+        if a.acg:
+            check_engine(Path(a.out), feats[val[:1]], wk, wv, apply_rope, a.acg, act[val[:1]])
+        return
     print(f"demos: {n} samples, prefix features {tuple(feats.shape)}, actions {tuple(act.shape)}; "
           f"train {len(tr)}, val {n_val}", flush=True)
 
