@@ -4,7 +4,7 @@
 # engine → PyTorch → engine, so that the shared machine's drifting load shows up as the spread
 # between the two engine rounds instead of silently biasing one side. Within each engine round the
 # guidance kinds alternate chunk by chunk (acg bench does that).
-#   PYTHON=/work/pyenv-lerobot/bin/python REPS=3 VARIANTS="n1.5-3b n1.6-3b n1.7" tools/bench_cpu_variants.sh
+#   PYTHON=/work/pyenv-lerobot/bin/python REPS=3 VARIANTS="n1.5-3b n1.6-3b n1.7" PRECISIONS="f32 bf16" tools/bench_cpu_variants.sh
 # About an hour on 2 busy cores (PyTorch's ACG chunk of N1.6 alone takes minutes). Peak memory is one
 # head at a time: up to 6.9 GB (N1.7 in f32).
 set -euo pipefail
@@ -13,15 +13,18 @@ PY="${PYTHON:-/work/pyenv-lerobot/bin/python}"
 REPS="${REPS:-3}"
 VARIANTS="${VARIANTS:-n1.5-3b n1.6-3b n1.7}"
 VL="${VL_TOKENS:-100}"
+PRECISIONS="${PRECISIONS:-f32 bf16}"
 
 echo "# $(date -u '+%F %T UTC'); $(lscpu | grep 'Model name' | sed 's/  */ /g'); $(nproc) cores; commit $(git rev-parse --short HEAD)"
 echo "# load average at start: $(cut -d' ' -f1-3 /proc/loadavg); MemAvailable $(grep MemAvailable /proc/meminfo | awk '{print $2/1048576 " GiB"}')"
 cargo build --release -q
 for v in $VARIANTS; do
   for round in 1 2; do
-    echo "## $v: acg (this engine), --device cpu, round $round; load $(cut -d' ' -f1 /proc/loadavg)"
-    ./target/release/acg bench --synthetic "$v" --device cpu --vl-tokens "$VL" --batch 1 \
-      --guidance vanilla,acg,acg-sequential --reps "$REPS" --json
+    for p in $PRECISIONS; do
+      echo "## $v: acg (this engine), --device cpu --precision $p, round $round; load $(cut -d' ' -f1 /proc/loadavg)"
+      ./target/release/acg bench --synthetic "$v" --device cpu --precision "$p" --vl-tokens "$VL" --batch 1 \
+        --guidance vanilla,acg,acg-sequential --reps "$REPS" --json
+    done
     if [ "$round" = 1 ]; then
       echo "## $v: PyTorch upstream head (tools/bench_torch_variants.py), eager, 2 threads; load $(cut -d' ' -f1 /proc/loadavg)"
       "$PY" tools/bench_torch_variants.py --variant "$v" --dtype f32,bf16 --vl-tokens "$VL" --batch 1 \

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib.machinery
 import importlib.util
 import io
 import os
@@ -192,7 +193,11 @@ def load_n1_6(isaac_root: str = DEFAULT_ISAAC_GR00T,
             try:
                 import tree  # noqa: F401  (dm-tree; only Gr00tN1d6.prepare_input uses it)
             except ImportError:
-                sys.modules["tree"] = types.ModuleType("tree")
+                stub = types.ModuleType("tree")
+                # A spec, so that importlib.util.find_spec("tree") (torch._dynamo's import-time
+                # scan) sees a module rather than raising "tree.__spec__ is None".
+                stub.__spec__ = importlib.machinery.ModuleSpec("tree", None)
+                sys.modules["tree"] = stub
         if os.path.isfile(mlp_path):
             _load_file("gr00t.model.modules.embodiment_conditioned_mlp", mlp_path)
             mlp_source = mlp_path
