@@ -72,7 +72,7 @@ def test_bad_observation_is_value_error_with_the_cli_message(policy, obs_b1, tmp
         ({"prior": np.zeros((1, 16, 8), np.float32), "prior_offset": 16}, r"prior offset h = 16 must be below the horizon T = 16"),
         ({"prior": np.zeros((1, 16, 8), np.float32), "prior_beta": -1.0}, "prior beta must be a finite non-negative number"),
         ({"prior": np.zeros((2, 16, 8), np.float32)}, r"prior: shape \(2, 16, 8\) must be the previous chunk"),
-        ({"image_mask": np.ones((1, 7), bool)}, "image_mask is read by GR00T-N1.6/N1.7 heads only"),
+        ({"image_mask": np.ones((1, 7), bool)}, "image_mask is read by the GR00T-N1.6/N1.7 AlternateVLDiT heads only; this is a GR00T-N1 head"),
         ({"vl_attention_mask": np.array([[1, 1, 0, 1, 1, 1, 1]])}, "marks token 2 of item 0 as padding"),
         ({"vl_attention_mask": np.ones((7, 1), bool)}, r"vl_attention_mask: expected shape \[B, S\]"),
     ],
@@ -92,7 +92,7 @@ def test_an_all_true_mask_is_accepted(policy, obs_b1):
     [
         ("vl", np.zeros((7, 64), np.float32), r"vl_embeds: expected 3 dimensions \[B, S, D\], found shape \(7, 64\)"),
         ("vl", np.zeros((1, 7, 64), np.int64), "vl_embeds must be a float array, found dtype int64"),
-        ("vl", np.zeros((1, 7, 32), np.float32), "vl_embeds width is 32, the model's cross-attention expects 64"),
+        ("vl", np.zeros((1, 7, 32), np.float32), r"vl_embeds width is 32, the GR00T-N1 head expects 64 \(the width of its cross-attention K/V inputs\)"),
         ("vl", np.full((1, 7, 64), np.inf, np.float32), "vl_embeds has a non-finite value inf at flat index 0"),
         ("state", np.zeros((1, 13), np.float32), "state has 13 dims, wider than the model's max_state_dim 12"),
         ("state", np.zeros((2, 10), np.float32), r"state holds 20 values, expected \[B = 1, 10\]"),
