@@ -3,7 +3,9 @@
 //! borrows them (C-contiguous float32 arrays are read in place; other float arrays are converted
 //! once by numpy), keyword arguments become a [`Guidance`] through [`Guidance::resolve`] (the
 //! CLI's defaults), and errors become Python exceptions by [`Error::class`], carrying the CLI's
-//! message. The GIL is released while a chunk is sampled.
+//! message. The GIL is released while a chunk is sampled. `Policy.sample` takes GR00T
+//! observations; `Policy.sample_prefix` the prefix-KV experts' (SmolVLA, π0, π0.5), whose prefix
+//! cache is copied into the observation once per call.
 
 use std::path::PathBuf;
 use std::sync::{Mutex, OnceLock};
@@ -25,7 +27,7 @@ use crate::error::{Error, ErrorClass};
 use crate::guidance::{Guidance, GuidanceKind, GuidanceParams, DEFAULT_SCALE};
 use crate::models::ModelInfo;
 use crate::observation::Observation;
-use crate::sampler::{Noise, Prior, SampleOptions};
+use crate::sampler::{Actions, Noise, Prior, SampleOptions};
 
 /// The engine error as the Python exception of its class, with the CLI's message.
 fn to_py(e: Error) -> PyErr {
@@ -294,28 +296,8 @@ impl PyPolicy {
         prior_beta: Option<f64>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let call_ns = now_ns();
-        if prior.is_none() && (prior_offset.is_some() || prior_beta.is_some()) {
-            return Err(value_error("prior_offset and prior_beta need a prior (the previous chunk)".into()));
-        }
-        let kind: GuidanceKind = guidance.parse().map_err(to_py)?;
-        let blocks = blocks
-            .map(|b| {
-                b.into_iter()
-                    .map(|x| {
-                        usize::try_from(x).map_err(|_| {
-                            value_error(format!("perturbed block {x} is not a non-negative integer"))
-                        })
-                    })
-                    .collect::<PyResult<Vec<usize>>>()
-            })
-            .transpose()?;
-        let params = GuidanceParams {
-            scale: scale.map(|s| s as f32),
-            blocks,
-            sigma: sigma.map(|s| s as f32),
-            n: non_negative(n, "n", usize::MAX as u128)?.map(|v| v as usize),
-        };
-        let g = Guidance::resolve(kind, &params, &self.info).map_err(to_py)?;
+        check_prior_args(prior, prior_offset, prior_beta)?;
+        let g = resolve_guidance(&self.info, guidance, scale, blocks, sigma, n)?;
         let steps = non_negative(steps, "steps", usize::MAX as u128)?.map(|v| v as usize);
         let seed = non_negative(seed, "seed", u64::MAX as u128)?.map(|v| v as u64);
 
@@ -367,68 +349,14 @@ impl PyPolicy {
             }
             obs = obs.with_mask(name, v.into_iter().map(|x| x != 0).collect()).map_err(to_py)?;
         }
-        let noise = match (noise, seed) {
-            (Some(_), Some(_)) => {
-                return Err(value_error("give noise or seed, not both".into()));
-            }
-            (Some(x), None) => {
-                let a = f32_input(x, "noise", Some((3, "[B, T, A]")))?;
-                let draws = if g.kind == GuidanceKind::Ensemble { g.n } else { 1 };
-                let want = [draws * vs[0], self.info.horizon, self.info.action_dim];
-                if a.shape() != want {
-                    return Err(value_error(format!(
-                        "noise: shape {} does not fit the observation batch and model: expected {}",
-                        py_shape(a.shape()),
-                        py_shape(&want)
-                    )));
-                }
-                // The initial actions are the integration's own state: the one float input copied.
-                Noise::Given(slice(&a, "noise")?.to_vec())
-            }
-            (None, s) => Noise::Seed(s.unwrap_or(0)),
-        };
-        let prior = match prior {
-            None => None,
-            Some(x) => {
-                let a = f32_input(x, "prior", Some((3, "[B, T, A]")))?;
-                let want = [vs[0], self.info.horizon, self.info.action_dim];
-                if a.shape() != want {
-                    return Err(value_error(format!(
-                        "prior: shape {} must be the previous chunk [B, T, A] = {}",
-                        py_shape(a.shape()),
-                        py_shape(&want)
-                    )));
-                }
-                let mut p = Prior::new(slice(&a, "prior")?.to_vec(), self.info.horizon);
-                if let Some(h) = non_negative(prior_offset, "prior_offset", usize::MAX as u128)? {
-                    p.offset = h as usize;
-                }
-                if let Some(b) = prior_beta {
-                    p.beta = b as f32;
-                }
-                Some(p)
-            }
-        };
+        let noise = noise_arg(&self.info, noise, seed, &g, vs[0])?;
+        let prior = prior_arg(&self.info, prior, prior_offset, prior_beta, vs[0])?;
         let opts = SampleOptions { steps, guidance: g, prior, ..Default::default() };
 
         let obs = &obs;
-        let (result, enter_ns, exit_ns) = py.detach(|| {
-            let mut p = self.inner.lock().map_err(|_| {
-                PyRuntimeError::new_err(
-                    "this policy hit an internal error in an earlier call and cannot be used: load it again",
-                )
-            })?;
-            let enter_ns = now_ns();
-            let r = p.sample(obs, &noise, &opts);
-            let exit_ns = now_ns();
-            r.map(|a| (a, enter_ns, exit_ns)).map_err(to_py)
-        })?;
+        let (result, enter_ns, exit_ns) = self.run(py, obs, &noise, &opts)?;
         let attached_ns = now_ns();
-        let shape = (result.batch, result.horizon, result.dim);
-        let out = numpy::ndarray::Array3::from_shape_vec(shape, result.data)
-            .map_err(|e| PyRuntimeError::new_err(format!("internal: actions shape: {e}")))?
-            .into_pyarray(py)
-            .into_any();
+        let out = actions_array(py, result)?;
         let rec = CallRecord {
             vl_embeds: obs.vl_embeds.as_ptr() as usize,
             state: obs.state.as_ptr() as usize,
@@ -443,6 +371,74 @@ impl PyPolicy {
             *l = Some(rec);
         }
         Ok(out)
+    }
+
+    /// One action chunk per observation for the prefix-KV experts (SmolVLA, π0, π0.5), float32
+    /// ``[B, T, A]``: the observation is the VLM prefix's per-layer key/value cache as LeRobot's
+    /// ``sample_actions`` holds it after its prefix pass (README, "The OBS contract for SmolVLA,
+    /// π0 and π0.5").
+    ///
+    /// ``prefix_keys``, ``prefix_values``: float ``[L, B, P, G, d]`` (the expert's L layers, G KV
+    /// heads of d dims; keys already rotated by RoPE at the prefix positions, values not);
+    /// ``prefix_mask``: bool or integer ``[B, P]`` (true = a real token); ``state``: float
+    /// ``[B, state_dim]`` where the model puts state in the suffix (π0), else None. For
+    /// ``guidance="cfg"`` the unconditional prompt's ``prefix_keys_uncond``,
+    /// ``prefix_values_uncond`` ``[L, B, P', G, d]`` and ``prefix_mask_uncond`` ``[B, P']``. Every
+    /// other argument is as in ``sample``. The prefix arrays are copied once per call (the engine
+    /// uploads them, zeroing padded tokens).
+    #[pyo3(signature = (prefix_keys, prefix_values, prefix_mask, state=None, *, noise=None, seed=None,
+        steps=None, guidance="acg", scale=None, blocks=None, sigma=None, n=None, prefix_keys_uncond=None,
+        prefix_values_uncond=None, prefix_mask_uncond=None, prior=None, prior_offset=None, prior_beta=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn sample_prefix<'py>(
+        &self,
+        py: Python<'py>,
+        prefix_keys: &Bound<'py, PyAny>,
+        prefix_values: &Bound<'py, PyAny>,
+        prefix_mask: &Bound<'py, PyAny>,
+        state: Option<&Bound<'py, PyAny>>,
+        noise: Option<&Bound<'py, PyAny>>,
+        seed: Option<i128>,
+        steps: Option<i128>,
+        guidance: &str,
+        scale: Option<f64>,
+        blocks: Option<Vec<i128>>,
+        sigma: Option<f64>,
+        n: Option<i128>,
+        prefix_keys_uncond: Option<&Bound<'py, PyAny>>,
+        prefix_values_uncond: Option<&Bound<'py, PyAny>>,
+        prefix_mask_uncond: Option<&Bound<'py, PyAny>>,
+        prior: Option<&Bound<'py, PyAny>>,
+        prior_offset: Option<i128>,
+        prior_beta: Option<f64>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        check_prior_args(prior, prior_offset, prior_beta)?;
+        let g = resolve_guidance(&self.info, guidance, scale, blocks, sigma, n)?;
+        let steps = non_negative(steps, "steps", usize::MAX as u128)?.map(|v| v as usize);
+        let seed = non_negative(seed, "seed", u64::MAX as u128)?.map(|v| v as u64);
+        let (k, v, shape, m) = prefix_arrays(prefix_keys, prefix_values, prefix_mask, "")?;
+        let batch = shape[1];
+        let mut obs = Observation::from_prefix(k, v, shape, m).map_err(to_py)?;
+        if let Some(st) = state {
+            let st = f32_input(st, "state", Some((2, "[B, state_dim]")))?;
+            obs = obs.with_state(slice(&st, "state")?.to_vec(), st.shape()[1]).map_err(to_py)?;
+        }
+        match (prefix_keys_uncond, prefix_values_uncond, prefix_mask_uncond) {
+            (None, None, None) => {}
+            (Some(k), Some(v), Some(m)) => {
+                let (k, v, shape, m) = prefix_arrays(k, v, m, "_uncond")?;
+                obs = obs.with_prefix_uncond(k, v, shape, m).map_err(to_py)?;
+            }
+            _ => return Err(value_error(
+                "give all three of prefix_keys_uncond, prefix_values_uncond and prefix_mask_uncond, or none"
+                    .into(),
+            )),
+        }
+        let noise = noise_arg(&self.info, noise, seed, &g, batch)?;
+        let prior = prior_arg(&self.info, prior, prior_offset, prior_beta, batch)?;
+        let opts = SampleOptions { steps, guidance: g, prior, ..Default::default() };
+        let (result, ..) = self.run(py, &obs, &noise, &opts)?;
+        actions_array(py, result)
     }
 
     /// The model: ``variant``, ``family``, the dimensions (``horizon`` T, ``action_dim`` A,
@@ -523,6 +519,170 @@ impl PyPolicy {
 
 /// Applies a per-chunk metric to a ``[T, A]`` chunk (→ float) or each chunk of ``[B, T, A]``
 /// (→ float64 array ``[B]``).
+impl PyPolicy {
+    /// Samples with the GIL released; returns the actions and when the engine was entered and left.
+    fn run(
+        &self,
+        py: Python<'_>,
+        obs: &Observation,
+        noise: &Noise,
+        opts: &SampleOptions,
+    ) -> PyResult<(Actions, u64, u64)> {
+        py.detach(|| {
+            let mut p = self.inner.lock().map_err(|_| {
+                PyRuntimeError::new_err(
+                    "this policy hit an internal error in an earlier call and cannot be used: load it again",
+                )
+            })?;
+            let enter_ns = now_ns();
+            let r = p.sample(obs, noise, opts);
+            let exit_ns = now_ns();
+            r.map(|a| (a, enter_ns, exit_ns)).map_err(to_py)
+        })
+    }
+}
+
+/// The actions as a numpy float32 array `[B, T, A]` (the vector is moved, not copied).
+fn actions_array(py: Python<'_>, a: Actions) -> PyResult<Bound<'_, PyAny>> {
+    let shape = (a.batch, a.horizon, a.dim);
+    Ok(numpy::ndarray::Array3::from_shape_vec(shape, a.data)
+        .map_err(|e| PyRuntimeError::new_err(format!("internal: actions shape: {e}")))?
+        .into_pyarray(py)
+        .into_any())
+}
+
+/// The guidance of `sample`'s keyword arguments, defaults resolved as the CLI does.
+fn resolve_guidance(
+    info: &ModelInfo,
+    guidance: &str,
+    scale: Option<f64>,
+    blocks: Option<Vec<i128>>,
+    sigma: Option<f64>,
+    n: Option<i128>,
+) -> PyResult<Guidance> {
+    let kind: GuidanceKind = guidance.parse().map_err(to_py)?;
+    let blocks = blocks
+        .map(|b| {
+            b.into_iter()
+                .map(|x| {
+                    usize::try_from(x).map_err(|_| {
+                        value_error(format!("perturbed block {x} is not a non-negative integer"))
+                    })
+                })
+                .collect::<PyResult<Vec<usize>>>()
+        })
+        .transpose()?;
+    let params = GuidanceParams {
+        scale: scale.map(|s| s as f32),
+        blocks,
+        sigma: sigma.map(|s| s as f32),
+        n: non_negative(n, "n", usize::MAX as u128)?.map(|v| v as usize),
+    };
+    Guidance::resolve(kind, &params, info).map_err(to_py)
+}
+
+fn check_prior_args(
+    prior: Option<&Bound<'_, PyAny>>,
+    offset: Option<i128>,
+    beta: Option<f64>,
+) -> PyResult<()> {
+    if prior.is_none() && (offset.is_some() || beta.is_some()) {
+        return Err(value_error("prior_offset and prior_beta need a prior (the previous chunk)".into()));
+    }
+    Ok(())
+}
+
+/// The initial noise: given (`[n·B, T, A]` for the ensemble, else `[B, T, A]`; copied, being the
+/// integration's own state) or drawn from `seed` (default 0, as in the CLI).
+fn noise_arg(
+    info: &ModelInfo,
+    noise: Option<&Bound<'_, PyAny>>,
+    seed: Option<u64>,
+    g: &Guidance,
+    batch: usize,
+) -> PyResult<Noise> {
+    match (noise, seed) {
+        (Some(_), Some(_)) => Err(value_error("give noise or seed, not both".into())),
+        (Some(x), None) => {
+            let a = f32_input(x, "noise", Some((3, "[B, T, A]")))?;
+            let draws = if g.kind == GuidanceKind::Ensemble { g.n } else { 1 };
+            let want = [draws * batch, info.horizon, info.action_dim];
+            if a.shape() != want {
+                return Err(value_error(format!(
+                    "noise: shape {} does not fit the observation batch and model: expected {}",
+                    py_shape(a.shape()),
+                    py_shape(&want)
+                )));
+            }
+            Ok(Noise::Given(slice(&a, "noise")?.to_vec()))
+        }
+        (None, s) => Ok(Noise::Seed(s.unwrap_or(0))),
+    }
+}
+
+/// Self-GAD's prior `[B, T, A]` with its offset h and strength β.
+fn prior_arg(
+    info: &ModelInfo,
+    prior: Option<&Bound<'_, PyAny>>,
+    prior_offset: Option<i128>,
+    prior_beta: Option<f64>,
+    batch: usize,
+) -> PyResult<Option<Prior>> {
+    let Some(x) = prior else { return Ok(None) };
+    let a = f32_input(x, "prior", Some((3, "[B, T, A]")))?;
+    let want = [batch, info.horizon, info.action_dim];
+    if a.shape() != want {
+        return Err(value_error(format!(
+            "prior: shape {} must be the previous chunk [B, T, A] = {}",
+            py_shape(a.shape()),
+            py_shape(&want)
+        )));
+    }
+    let mut p = Prior::new(slice(&a, "prior")?.to_vec(), info.horizon);
+    if let Some(h) = non_negative(prior_offset, "prior_offset", usize::MAX as u128)? {
+        p.offset = h as usize;
+    }
+    if let Some(b) = prior_beta {
+        p.beta = b as f32;
+    }
+    Ok(Some(p))
+}
+
+/// A prefix set's keys, values, `[L, B, P, G, d]` and mask, as `Observation::from_prefix` takes them.
+type PrefixParts = (Vec<f32>, Vec<f32>, [usize; 5], Vec<bool>);
+
+/// One prefix set (`suffix` "" or "_uncond"): keys and values float `[L, B, P, G, d]` of one
+/// shape, the mask `[B, P]`.
+fn prefix_arrays(
+    keys: &Bound<'_, PyAny>,
+    values: &Bound<'_, PyAny>,
+    mask: &Bound<'_, PyAny>,
+    suffix: &str,
+) -> PyResult<PrefixParts> {
+    let (kn, vn, mn) =
+        (format!("prefix_keys{suffix}"), format!("prefix_values{suffix}"), format!("prefix_mask{suffix}"));
+    let k = f32_input(keys, &kn, Some((5, "[L, B, P, G, d]")))?;
+    let v = f32_input(values, &vn, Some((5, "[L, B, P, G, d]")))?;
+    if v.shape() != k.shape() {
+        return Err(value_error(format!(
+            "{vn}: shape {} must equal the shape of {kn}, {}",
+            py_shape(v.shape()),
+            py_shape(k.shape())
+        )));
+    }
+    let ks = k.shape();
+    let shape = [ks[0], ks[1], ks[2], ks[3], ks[4]];
+    let (m, ms) = int_input(mask, &mn, b"biu", "a bool or integer array", 2, "[B, P]")?;
+    if ms != [shape[1], shape[2]] {
+        return Err(value_error(format!(
+            "{mn}: expected shape [B, P] = {} (of {kn}), found {}",
+            py_shape(&[shape[1], shape[2]]),
+            py_shape(&ms)
+        )));
+    }
+    Ok((slice(&k, &kn)?.to_vec(), slice(&v, &vn)?.to_vec(), shape, m.into_iter().map(|x| x != 0).collect()))
+}
+
 fn per_chunk<'py>(
     actions: &Bound<'py, PyAny>,
     dt: f64,

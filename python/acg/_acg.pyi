@@ -58,6 +58,32 @@ class Policy:
     ) -> npt.NDArray[np.float32]:
         """One action chunk per observation, float32 [B, T, A]."""
         ...
+    def sample_prefix(
+        self,
+        prefix_keys: ArrayLike,
+        prefix_values: ArrayLike,
+        prefix_mask: ArrayLike,
+        state: Optional[ArrayLike] = None,
+        *,
+        noise: Optional[ArrayLike] = None,
+        seed: Optional[int] = None,
+        steps: Optional[int] = None,
+        guidance: Guidance = "acg",
+        scale: Optional[float] = None,
+        blocks: Optional[Sequence[int]] = None,
+        sigma: Optional[float] = None,
+        n: Optional[int] = None,
+        prefix_keys_uncond: Optional[ArrayLike] = None,
+        prefix_values_uncond: Optional[ArrayLike] = None,
+        prefix_mask_uncond: Optional[ArrayLike] = None,
+        prior: Optional[ArrayLike] = None,
+        prior_offset: Optional[int] = None,
+        prior_beta: Optional[float] = None,
+    ) -> npt.NDArray[np.float32]:
+        """SmolVLA / π0 / π0.5: one action chunk per observation from the VLM prefix's per-layer
+        K/V cache ([L, B, P, G, d] keys and values, [B, P] mask; π0's state [B, state_dim]),
+        float32 [B, T, A]."""
+        ...
     @property
     def config(self) -> Dict[str, Any]: ...
     @property
