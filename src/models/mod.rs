@@ -45,6 +45,28 @@ pub enum Stream {
     Noised,
 }
 
+/// Streams one evaluation holds side by side (ACG's coherent + incoherent, CFG's two, WNG's two):
+/// what every family sizes its workspaces for.
+pub(crate) const MAX_STREAMS: usize = 2;
+
+/// The stream invariants every family's `velocity` relies on: 1..=[`MAX_STREAMS`] streams, the
+/// incoherent ones last (they fork off the shared prefix). The sampler never asks otherwise, so a
+/// violation is an internal error.
+pub(crate) fn check_streams(streams: &[Stream]) -> Result<()> {
+    if streams.is_empty() || streams.len() > MAX_STREAMS {
+        return Err(Error::InvalidArgument(format!(
+            "internal: {} streams in one evaluation (1..={MAX_STREAMS})",
+            streams.len()
+        )));
+    }
+    if let Some(i) = streams.iter().position(|s| *s == Stream::Incoherent) {
+        if streams[i..].iter().any(|s| *s != Stream::Incoherent) {
+            return Err(Error::InvalidArgument("internal: incoherent streams must come last".into()));
+        }
+    }
+    Ok(())
+}
+
 /// What a velocity evaluation's streams need besides their roles.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct EvalPlan<'a> {

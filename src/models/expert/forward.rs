@@ -27,12 +27,9 @@ use crate::backend::{
 };
 use crate::error::{Error, Result};
 use crate::filter::gaussian_filter_matrix;
-use crate::models::{EvalPlan, ModelWeights, Stream};
+use crate::models::{check_streams, EvalPlan, ModelWeights, Stream, MAX_STREAMS};
 use crate::observation::{Observation, Prefix};
 use crate::weights::HostData;
-
-/// Streams one evaluation holds side by side (ACG's coherent + incoherent, CFG's two, WNG's two).
-pub(crate) const MAX_STREAMS: usize = 2;
 
 /// Where a norm's scale comes from.
 #[derive(Debug, Clone, Copy)]
@@ -636,22 +633,12 @@ impl Model {
         out: Tensor,
         slot: usize,
     ) -> Result<()> {
-        if streams.is_empty() || streams.len() > MAX_STREAMS {
-            return Err(Error::InvalidArgument(format!(
-                "internal: {} streams in one evaluation (1..={MAX_STREAMS})",
-                streams.len()
-            )));
-        }
+        check_streams(streams)?;
         let pass = self.pass(plan)?;
         if streams.contains(&Stream::Uncond) && pass.ws.sets.len() < 2 {
             return Err(Error::InvalidArgument(
                 "internal: an unconditional stream without an unconditional prefix".into(),
             ));
-        }
-        if let Some(i) = streams.iter().position(|s| *s == Stream::Incoherent) {
-            if streams[i..].iter().any(|s| *s != Stream::Incoherent) {
-                return Err(Error::InvalidArgument("internal: incoherent streams must come last".into()));
-            }
         }
         pass.velocity(be, step, x, streams, out, slot);
         Ok(())

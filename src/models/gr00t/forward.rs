@@ -22,7 +22,7 @@ use crate::backend::{
 };
 use crate::error::{Error, Result};
 use crate::filter::gaussian_filter_matrix;
-use crate::models::{EvalPlan, ModelWeights, Stream};
+use crate::models::{check_streams, EvalPlan, ModelWeights, Stream, MAX_STREAMS};
 use crate::observation::Observation;
 
 /// LayerNorm epsilon inside the DiT blocks (`norm1`, `norm3`).
@@ -608,12 +608,7 @@ impl Model {
         out: Tensor,
         slot: usize,
     ) -> Result<()> {
-        if streams.is_empty() || streams.len() > MAX_STREAMS {
-            return Err(Error::InvalidArgument(format!(
-                "internal: {} streams in one evaluation (1..={MAX_STREAMS})",
-                streams.len()
-            )));
-        }
+        check_streams(streams)?;
         self.pass(plan)?.velocity(be, step, x, streams, out, slot);
         Ok(())
     }
@@ -647,9 +642,6 @@ fn write_masks<B: Backend>(
     be.write(non_image_t, &non_img)?;
     be.write(image_t, &img)
 }
-
-/// Streams one evaluation holds side by side (ACG's coherent + incoherent, CFG's two, WNG's two).
-const MAX_STREAMS: usize = 2;
 
 /// Borrowed view of one chunk's state, so the per-step code reads as the equations.
 struct Pass<'a> {
