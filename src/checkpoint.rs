@@ -137,14 +137,7 @@ impl Checkpoint {
     /// never lets an output overwrite one of them).
     pub fn read_paths(&self) -> Vec<PathBuf> {
         let mut v = vec![self.dir.join("config.json")];
-        v.extend(self.model.other_config_files());
-        // SmolVLA's and π0's side files, read when present.
-        for side in ["vlm_config.json", "gemma_variants.json"] {
-            let p = self.dir.join(side);
-            if crate::io::exists(&p) {
-                v.push(p);
-            }
-        }
+        v.extend(self.model.other_config_files(&self.dir));
         let index = self.dir.join("model.safetensors.index.json");
         if crate::io::exists(&index) {
             v.push(index);

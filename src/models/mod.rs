@@ -290,14 +290,25 @@ impl ModelConfig {
         }
     }
 
-    /// Config files besides the checkpoint's own `config.json` that the config was read from.
-    pub fn other_config_files(&self) -> Vec<std::path::PathBuf> {
+    /// Config files besides the checkpoint folder `dir`'s own `config.json` that the config was
+    /// read from: GR00T's base model config, SmolVLA's `vlm_config.json`, π0's
+    /// `gemma_variants.json` (each where present).
+    pub fn other_config_files(&self, dir: &Path) -> Vec<std::path::PathBuf> {
+        let side = |name: &str| {
+            let p = dir.join(name);
+            if crate::io::exists(&p) {
+                vec![p]
+            } else {
+                Vec::new()
+            }
+        };
         match self {
             ModelConfig::Gr00t(c) => match &c.base_model {
                 Some(gr00t::BaseModel::Folder(p)) => vec![p.clone()],
                 _ => Vec::new(),
             },
-            ModelConfig::SmolVla(_) | ModelConfig::Pi0(_) => Vec::new(),
+            ModelConfig::SmolVla(_) => side(smolvla::config::VLM_CONFIG_FILE),
+            ModelConfig::Pi0(_) => side(pi0::config::GEMMA_VARIANTS_FILE),
         }
     }
 

@@ -133,11 +133,14 @@ impl Pi0Config {
     }
 }
 
+/// The side file of a π0 / π0.5 checkpoint folder with Gemma variants the built-in table lacks.
+pub const GEMMA_VARIANTS_FILE: &str = "gemma_variants.json";
+
 /// A Gemma variant by name: the built-in table first, then `gemma_variants.json`
 /// (`{"variants": {name: {width, depth, mlp_dim, num_heads, num_kv_heads, head_dim}}}`), else an
 /// error naming the variant. A file entry for a built-in name must agree with the table.
 fn variant(name: &str, key: &str, dir: Option<&Path>, cfg_path: &Path) -> Result<GemmaVariant> {
-    let file = dir.map(|d| d.join("gemma_variants.json")).filter(|p| crate::io::exists(p));
+    let file = dir.map(|d| d.join(GEMMA_VARIANTS_FILE)).filter(|p| crate::io::exists(p));
     let from_file = match &file {
         Some(p) => {
             let root = crate::models::read_config_json(p)?;

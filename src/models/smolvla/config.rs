@@ -139,11 +139,14 @@ impl SmolVlaConfig {
     }
 }
 
+/// The side file of a SmolVLA checkpoint folder holding the VLM's config.
+pub const VLM_CONFIG_FILE: &str = "vlm_config.json";
+
 /// The VLM text config: `vlm_config.json` in the checkpoint folder (the HF `SmolVLMConfig`
 /// dict, `text_config` inside), else the built-in table.
 fn text_config(name: &str, dir: Option<&Path>) -> Result<TextConfig> {
     if let Some(dir) = dir {
-        let p = dir.join("vlm_config.json");
+        let p = dir.join(VLM_CONFIG_FILE);
         if crate::io::exists(&p) {
             let root = crate::models::read_config_json(&p)?;
             let err = |msg: String| Error::Config { path: p.clone(), msg };
@@ -184,7 +187,7 @@ fn text_config(name: &str, dir: Option<&Path>) -> Result<TextConfig> {
     let Some(&(_, hidden, heads, kv, head_dim, layers, eps)) =
         BUILTIN_TEXT_CONFIGS.iter().find(|e| e.0 == name)
     else {
-        let at = dir.map(|d| d.join("vlm_config.json")).unwrap_or_else(|| "vlm_config.json".into());
+        let at = dir.map(|d| d.join(VLM_CONFIG_FILE)).unwrap_or_else(|| VLM_CONFIG_FILE.into());
         return Err(Error::Config {
             path: at,
             msg: format!(
