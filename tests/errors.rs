@@ -2,29 +2,12 @@
 
 mod common;
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use acg::checkpoint::Checkpoint;
 use acg::{Guidance, Noise, Observation, Policy, SampleOptions};
-use common::{copy_fixture, model_dir};
-use safetensors::{Dtype, SafeTensors};
-
-type Tensors = BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>;
-
-fn read_tensors(path: &Path) -> Tensors {
-    let bytes = std::fs::read(path).unwrap();
-    let st = SafeTensors::deserialize(&bytes).unwrap();
-    st.tensors().into_iter().map(|(n, v)| (n, (v.dtype(), v.shape().to_vec(), v.data().to_vec()))).collect()
-}
-
-fn write_tensors(path: &Path, t: &Tensors) {
-    let views: Vec<(String, safetensors::tensor::TensorView)> = t
-        .iter()
-        .map(|(n, (d, s, b))| (n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap()))
-        .collect();
-    std::fs::write(path, safetensors::serialize(views, None).unwrap()).unwrap();
-}
+use common::{copy_fixture, model_dir, read_tensors, write_tensors, Tensors};
+use safetensors::Dtype;
 
 fn with_tensors(edit: impl FnOnce(&mut Tensors)) -> tempfile::TempDir {
     let tmp = copy_fixture("f32");

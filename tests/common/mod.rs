@@ -1,10 +1,11 @@
 //! Shared helpers of the integration tests: the golden cases made by `tools/make_fixtures.py`.
 #![allow(dead_code)]
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use acg::{Guidance, GuidanceKind, Observation, SampleOptions};
-use safetensors::SafeTensors;
+use safetensors::{Dtype, SafeTensors};
 
 pub fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny")
@@ -22,6 +23,23 @@ pub fn copy_fixture(kind: &str) -> tempfile::TempDir {
         std::fs::copy(e.path(), tmp.path().join(e.file_name())).unwrap();
     }
     tmp
+}
+
+/// A safetensors file's tensors by name: (dtype, shape, bytes), for tests that edit a checkpoint.
+pub type Tensors = BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>;
+
+pub fn read_tensors(path: &Path) -> Tensors {
+    let bytes = std::fs::read(path).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    st.tensors().into_iter().map(|(n, v)| (n, (v.dtype(), v.shape().to_vec(), v.data().to_vec()))).collect()
+}
+
+pub fn write_tensors(path: &Path, t: &Tensors) {
+    let views: Vec<(String, safetensors::tensor::TensorView)> = t
+        .iter()
+        .map(|(n, (d, s, b))| (n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap()))
+        .collect();
+    std::fs::write(path, safetensors::serialize(views, None).unwrap()).unwrap();
 }
 
 pub struct Case {
