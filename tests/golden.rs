@@ -6,6 +6,7 @@ use std::collections::HashMap;
 
 use acg::backend::Backend;
 use acg::checkpoint::load_checkpoint;
+use acg::cpu::bf16::Kernel;
 use acg::cpu::{CpuBackend, CpuOptions, CpuPrecision};
 use acg::{GuidanceKind, Noise, Policy};
 use common::{cases, model_dir, prior_cases, rel_l2};
@@ -43,12 +44,12 @@ fn sequential_schedule_gives_the_same_actions() {
     }
 }
 
-/// bf16 weights and matmul inputs on the CPU (everything else f32), against the same PyTorch f32
-/// outputs: the accuracy target of the bf16 path (PyTorch's own full-bf16 head lands at 7e-3 to
+/// bf16 weights (and matmul inputs, on the kernels that round them) on the CPU (everything else
+/// f32), against the same PyTorch f32 outputs: the accuracy target of the bf16 path (PyTorch's own full-bf16 head lands at 7e-3 to
 /// 1.1e-2 on N1-2B-sized cases).
 const TOL_BF16: f64 = 5e-3;
 
-fn bf16_policy(model: &str, kernel: Option<acg::cpu::bf16::Kernel>) -> Policy {
+fn bf16_policy(model: &str, kernel: Option<Kernel>) -> Policy {
     let opts = CpuOptions { precision: CpuPrecision::Bf16, kernel };
     Policy::new(CpuBackend::with_options(&opts).unwrap(), load_checkpoint(&model_dir(model)).unwrap())
         .unwrap()
@@ -70,17 +71,21 @@ fn every_golden_case_matches_pytorch_in_bf16() {
             p.backend().device_name()
         );
         assert!(err <= TOL_BF16, "{}: bf16 relative L2 {err:.3e} > {TOL_BF16:e}", case.name);
-        // bf16 must actually change the arithmetic (a silent f32 run would pass the bound too).
-        assert!(err > 1e-6, "{}: bf16 result identical to f32 ({err:e})", case.name);
+        // bf16 must actually change the arithmetic (a silent f32 run would pass the bound too):
+        // f32 weights are rounded, and kernels with bf16 arithmetic round the inputs too. (Weights
+        // stored as bf16 times f32 inputs is what the f32 path computes.)
+        if case.model == "f32" || Kernel::selected().rounds_inputs() {
+            assert!(err > 1e-6, "{}: bf16 result identical to f32 ({err:e})", case.name);
+        }
     }
     println!("worst bf16 rel L2 {worst:.2e}");
 }
 
 #[test]
 fn every_bf16_kernel_runs_the_golden_cases() {
-    use acg::cpu::bf16::Kernel;
+    // Every case, not a sample: the 4-step ACG case is the one closest to the bound.
     let all = cases();
-    let picked: Vec<_> = all.iter().filter(|c| c.model == "f32").take(4).collect();
+    let picked: Vec<_> = all.iter().filter(|c| c.model == "f32").collect();
     for kernel in Kernel::ALL {
         if !kernel.available() {
             println!("bf16 kernel `{}` skipped: not supported by this CPU/OS", kernel.name());

@@ -27,8 +27,8 @@ pub enum CpuPrecision {
     /// f32 weights and products.
     #[default]
     F32,
-    /// bf16 weights (half the memory and the bytes streamed per step), matmul inputs rounded to
-    /// bf16, f32 accumulation.
+    /// bf16 weights (half the memory and the bytes streamed per step), f32 accumulation; matmul
+    /// inputs rounded to bf16 by the kernels with bf16 arithmetic (AMX, AVX512-BF16).
     Bf16,
 }
 

@@ -1,8 +1,8 @@
 //! The widening kernels, for CPUs without bf16 arithmetic: each 32-bit lane of a packed pair-row
 //! holds `(W[c][2p], W[c][2p+1])` as the low and high halves, so `lane << 16` is the even weight
-//! as an f32 and `lane & 0xffff0000` the odd one; both are FMA'd with the broadcast (already
-//! bf16-rounded) f32 `x[r][2p]`, `x[r][2p+1]`. `x` is packed as f32 `[m, kp]` so the broadcasts
-//! come straight from memory.
+//! as an f32 and `lane & 0xffff0000` the odd one; both are FMA'd with the broadcast f32
+//! `x[r][2p]`, `x[r][2p+1]` (not rounded to bf16: see the parent module). `x` is copied as f32
+//! `[m, kp]` so the broadcasts come straight from memory.
 
 /// AVX-512F: 16 columns per vector; 5 rows × 4 n-blocks of accumulators + 8 widened weights.
 #[cfg(target_arch = "x86_64")]
@@ -16,7 +16,7 @@ pub(super) mod avx512 {
     pub(in super::super) const NB: usize = 4;
     const R: usize = 5;
 
-    /// A panel; `xp` is the bf16-rounded `x` as f32, `[m, kp]`.
+    /// A panel; `xp` is `x` as f32, `[m, kp]`.
     ///
     /// # Safety
     /// The CPU supports AVX-512F; otherwise as [`drive`] with 4-byte elements.
@@ -101,7 +101,7 @@ pub(super) mod avx2 {
     pub(in super::super) const NB: usize = 1;
     const R: usize = 4;
 
-    /// A panel; `xp` is the bf16-rounded `x` as f32, `[m, kp]`.
+    /// A panel; `xp` is `x` as f32, `[m, kp]`.
     ///
     /// # Safety
     /// The CPU supports AVX2 and FMA; otherwise as [`drive`] with 4-byte elements.
@@ -180,7 +180,7 @@ pub(super) mod portable {
     pub(in super::super) const NB: usize = 1;
     const R: usize = 4;
 
-    /// A panel; `xp` is the bf16-rounded `x` as f32, `[m, kp]`.
+    /// A panel; `xp` is `x` as f32, `[m, kp]`.
     ///
     /// # Safety
     /// As [`drive`] with 4-byte elements.

@@ -1,4 +1,5 @@
-//! Every kernel this machine can run, against an f64 reference of the bf16-rounded operands.
+//! Every kernel this machine can run, against an f64 reference of its operands: the bf16 weights
+//! and `x`, rounded to bf16 by the kernels that [round inputs](Kernel::rounds_inputs).
 
 use rayon::prelude::*;
 
@@ -31,12 +32,21 @@ fn kernels() -> Vec<Kernel> {
         .collect()
 }
 
-/// f64 products of the rounded operands, and the sum of |terms| (the scale of the rounding error
-/// of an f32 accumulation, since the result itself may cancel to near zero).
-fn reference(x: &[f32], m: usize, w: &PackedBf16) -> (Vec<f64>, Vec<f64>) {
+/// `x` as `kernel` multiplies it.
+fn input(kernel: Kernel, v: f32) -> f32 {
+    if kernel.rounds_inputs() {
+        round_bf16(v)
+    } else {
+        v
+    }
+}
+
+/// f64 products of the operands as `kernel` sees them, and the sum of |terms| (the scale of the
+/// rounding error of an f32 accumulation, since the result itself may cancel to near zero).
+fn reference(kernel: Kernel, x: &[f32], m: usize, w: &PackedBf16) -> (Vec<f64>, Vec<f64>) {
     let (n, k) = (w.n(), w.k());
     let wf = w.to_f32();
-    let xr: Vec<f64> = x.iter().map(|&v| round_bf16(v) as f64).collect();
+    let xr: Vec<f64> = x.iter().map(|&v| input(kernel, v) as f64).collect();
     let mut want = vec![0f64; m * n];
     let mut scale = vec![0f64; m * n];
     want.par_chunks_mut(n).zip(scale.par_chunks_mut(n)).enumerate().for_each(|(i, (wr, sr))| {
@@ -110,8 +120,8 @@ fn every_kernel_matches_reference_on_odd_shapes() {
                 let x = fill(m * k, (m * 31 + k) as u64);
                 let wf = fill(n * k, (n * 17 + k + 5) as u64);
                 let w = PackedBf16::from_f32(&wf, n, k).unwrap();
-                let (want, scale) = reference(&x, m, &w);
                 for &kernel in &ks {
+                    let (want, scale) = reference(kernel, &x, m, &w);
                     for epi in [Epilogue::STORE, Epilogue::ACCUMULATE] {
                         check_against(kernel, &x, m, &w, &want, &scale, n, &epi);
                         check_against(kernel, &x, m, &w, &want, &scale, n + 3, &epi);
@@ -129,8 +139,8 @@ fn fused_epilogues_match_reference() {
         let x = fill(m * k, 3);
         let w = PackedBf16::from_f32(&fill(n * k, 4), n, k).unwrap();
         let bias = fill(n, 5);
-        let (want, scale) = reference(&x, m, &w);
         for &kernel in &ks {
+            let (want, scale) = reference(kernel, &x, m, &w);
             for act in [Activation::None, Activation::GeluTanh, Activation::Silu, Activation::Relu] {
                 for accumulate in [false, true] {
                     for bias in [None, Some(&bias[..])] {
@@ -144,7 +154,7 @@ fn fused_epilogues_match_reference() {
 }
 
 /// x values halfway between two bf16 (and just off halfway), times a one-hot weight: every kernel
-/// must return exactly the round-to-nearest-even value of x.
+/// that rounds inputs must return exactly the round-to-nearest-even value of x, the others x.
 #[test]
 fn x_is_rounded_to_nearest_even() {
     let ks = kernels();
@@ -167,7 +177,10 @@ fn x_is_rounded_to_nearest_even() {
         let mut y = vec![0f32; m * k];
         matmul_with(kernel, &x, m, &w, &mut y, k, &Epilogue::STORE);
         for (i, &v) in y.iter().enumerate() {
-            let want = bf16_to_f32(cases[i % k].1 as u16);
+            let want = match kernel.rounds_inputs() {
+                true => bf16_to_f32(cases[i % k].1 as u16),
+                false => x[i],
+            };
             assert_eq!(
                 v.to_bits(),
                 want.to_bits(),
@@ -224,6 +237,7 @@ fn conversion_of_x_is_bit_identical_to_scalar() {
 #[test]
 fn engine_shapes_through_the_public_entry_points() {
     // DiT-sized products: the multi-panel parallel split, both m of a guidance pair, N1.5's 98 rows.
+    let kernel = Kernel::selected();
     for &(m, k, n) in &[(17usize, 1536usize, 1536usize), (34, 1536, 6144), (34, 6144, 1536), (98, 1536, 3072)]
     {
         let x = fill(m * k, 1);
@@ -245,7 +259,7 @@ fn engine_shapes_through_the_public_entry_points() {
         let wr = w.to_f32();
         for (i, j) in [(0, 0), (m - 1, n - 1), (m / 2, n / 3), (m - 1, 0), (0, n - 1), (m / 3, n / 2 + 7)] {
             let terms: Vec<f64> =
-                (0..k).map(|p| round_bf16(x[i * k + p]) as f64 * wr[j * k + p] as f64).collect();
+                (0..k).map(|p| input(kernel, x[i * k + p]) as f64 * wr[j * k + p] as f64).collect();
             let (acc, scale) = (terms.iter().sum::<f64>(), terms.iter().map(|t| t.abs()).sum::<f64>());
             let want = acc + y0[i * n + j] as f64;
             assert!((y[i * n + j] as f64 - want).abs() <= 1e-5 * scale + 1e-6, "m{m} k{k} n{n} ({i},{j})");
@@ -291,7 +305,8 @@ fn concurrent_and_nested_calls() {
             let mut y = vec![0f32; m * n];
             matmul_with(kernel, &x, m, &w, &mut y, n, &Epilogue::STORE);
             for (i, j) in [(0, 0), (m - 1, n - 1), (m / 2, n / 2)] {
-                let want: f64 = (0..k).map(|p| round_bf16(x[i * k + p]) as f64 * wr[j * k + p] as f64).sum();
+                let want: f64 =
+                    (0..k).map(|p| input(kernel, x[i * k + p]) as f64 * wr[j * k + p] as f64).sum();
                 assert!((y[i * n + j] as f64 - want).abs() < 1e-3, "{kernel:?} task {t}: ({i},{j})");
             }
         });
