@@ -44,7 +44,23 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence
 import torch
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_LEROBOT_SRC = Path(os.environ.get("LEROBOT_SRC", "/work/upstream/lerobot-0.4.4"))
+
+
+def _default_lerobot_src() -> Path:
+    """`LEROBOT_SRC`, else the folder holding an installed `lerobot` package (located, not
+    imported: `import lerobot.policies` pulls the whole framework), else the unpacked wheel's
+    conventional place."""
+    if "LEROBOT_SRC" in os.environ:
+        return Path(os.environ["LEROBOT_SRC"])
+    import importlib.util
+
+    spec = importlib.util.find_spec("lerobot")
+    if spec is not None and spec.origin:
+        return Path(spec.origin).resolve().parent.parent
+    return Path("/work/upstream/lerobot-0.4.4")
+
+
+DEFAULT_LEROBOT_SRC = _default_lerobot_src()
 FAMILIES = ("smolvla", "pi0", "pi05")
 
 _STATE: Dict[str, Any] = {"src": None, "mods": {}}

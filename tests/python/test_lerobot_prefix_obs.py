@@ -29,6 +29,10 @@ import lerobot_prefix_obs as po  # noqa: E402
 import lerobot_vla as lv  # noqa: E402
 
 FIX = ROOT / "tests" / "fixtures"
+# The fixtures' K/V were captured by the same LeRobot code on another CPU (AVX-512); PyTorch's f32
+# kernels round differently per instruction set, which after the VLM's layers shows up as max |diff|
+# of about 2e-6 on values of order 1 (measured on an AVX2-only AMD EPYC).
+KV_TOL = 1e-5
 
 
 def _needs_family(family):
@@ -88,7 +92,7 @@ def test_prefix_obs_matches_fixture(family, model, tmp_path):
     assert tuple(got["prefix_mask"].shape) == (B, P)
     for k in ("prefix_keys", "prefix_values"):
         diff = (got[k] - want[k]).abs().max().item()
-        assert diff <= 1e-6, f"{k}: max |diff| {diff}"
+        assert diff <= KV_TOL, f"{k}: max |diff| {diff}"
     assert torch.equal(got["prefix_mask"], want["prefix_mask"])
     assert not bool(got["prefix_mask"].all()), "the fixture batch has padding"
     if family == "pi0":
@@ -98,7 +102,7 @@ def test_prefix_obs_matches_fixture(family, model, tmp_path):
     if model == "f32":
         _, cfg_want = _case(family, "cfg_b2_s3")
         for k in ("prefix_keys_uncond", "prefix_values_uncond"):
-            assert (got[k] - cfg_want[k]).abs().max().item() <= 1e-6
+            assert (got[k] - cfg_want[k]).abs().max().item() <= KV_TOL
         assert torch.equal(got["prefix_mask_uncond"], cfg_want["prefix_mask_uncond"])
     # The written OBS drives the upstream denoise loop to the fixture's expected actions.
     obs = lv.Obs(got["prefix_keys"], got["prefix_values"], got["prefix_mask"], got.get("state"))
@@ -122,7 +126,7 @@ def test_cli_smolvla(tmp_path):
     assert "prefix_keys: float32 [4, 2, 15, 2, 16]" in r.stdout
     _, want = _case("smolvla", "vanilla_b2")
     got = load_file(str(out))
-    assert (got["prefix_keys"] - want["prefix_keys"]).abs().max().item() <= 1e-6
+    assert (got["prefix_keys"] - want["prefix_keys"]).abs().max().item() <= KV_TOL
 
 
 def test_rejects_unprepared_batch():
