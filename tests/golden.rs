@@ -45,8 +45,8 @@ fn sequential_schedule_gives_the_same_actions() {
 }
 
 /// bf16 weights (and matmul inputs, on the kernels that round them) on the CPU (everything else
-/// f32), against the same PyTorch f32 outputs: the accuracy target of the bf16 path (PyTorch's own full-bf16 head lands at 7e-3 to
-/// 1.1e-2 on N1-2B-sized cases).
+/// f32), against the same PyTorch f32 outputs: the accuracy target of the bf16 path (PyTorch's own
+/// full-bf16 head lands at 7e-3 to 1.1e-2 on N1-2B-sized cases).
 const TOL_BF16: f64 = 5e-3;
 
 fn bf16_policy(model: &str, kernel: Option<Kernel>) -> Policy {
@@ -71,9 +71,12 @@ fn every_golden_case_matches_pytorch_in_bf16() {
             p.backend().device_name()
         );
         assert!(err <= TOL_BF16, "{}: bf16 relative L2 {err:.3e} > {TOL_BF16:e}", case.name);
-        // bf16 must actually change the arithmetic (a silent f32 run would pass the bound too):
-        // f32 weights are rounded, and kernels with bf16 arithmetic round the inputs too. (Weights
-        // stored as bf16 times f32 inputs is what the f32 path computes.)
+        // The bf16 path must actually run (a silent f32 run would pass the bound too).
+        let device = p.backend().device_name();
+        assert!(device.contains("bf16 weights"), "{}: not the bf16 path: {device}", case.name);
+        // And change the arithmetic where it can: f32 weights are rounded, and kernels with bf16
+        // arithmetic round the inputs too. (Weights stored as bf16 times f32 inputs is exactly
+        // what the f32 path computes.)
         if case.model == "f32" || Kernel::selected().rounds_inputs() {
             assert!(err > 1e-6, "{}: bf16 result identical to f32 ({err:e})", case.name);
         }

@@ -44,10 +44,18 @@ def chunk(rows, t, layers, blocks, vl_layers, adim, s, steps):
     return per_chunk + steps * vanilla_step, per_chunk + steps * (vanilla_step + ic_step), per_chunk
 
 
+def positive(text: str) -> int:
+    """An integer ≥ 1 (argparse turns the ValueError into one usage line)."""
+    v = int(text)
+    if v < 1:
+        raise ValueError(text)
+    return v
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--vl-tokens", type=int, default=100)
-    ap.add_argument("--steps", type=int, default=4)
+    ap.add_argument("--vl-tokens", type=positive, default=100)
+    ap.add_argument("--steps", type=positive, default=4)
     a = ap.parse_args()
     print(f"{a.vl_tokens} VL tokens, {a.steps} steps, batch 1")
     print(f"{'head':<15} {'vanilla GMAC':>13} {'ACG GMAC':>9} {'ACG ÷ vanilla':>14} {'per-chunk share':>16}")

@@ -40,8 +40,8 @@ BF16_CASES = [(c, t) for c, t in load_cases("cases") if c["guidance"] in ("vanil
 
 @pytest.mark.parametrize("case,t", BF16_CASES, ids=[c["name"] for c, _ in BF16_CASES])
 def test_cpu_bf16_is_within_5e_3_of_pytorch_f32(case, t):
-    # precision="bf16" on the CPU: bf16 weights (and matmul inputs on AMX / AVX512-BF16), f32 accumulation (issue 9's
-    # accuracy target, as tests/golden.rs checks it for every kernel).
+    # precision="bf16" on the CPU: bf16 weights (and matmul inputs on AMX / AVX512-BF16), f32
+    # accumulation (issue 9's accuracy target, as tests/golden.rs checks it for every kernel).
     key = case["model"] + "/bf16"
     if key not in _policies:
         _policies[key] = acg.Policy(FIXTURES / case["model"], device="cpu", precision="bf16")
