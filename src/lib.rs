@@ -35,6 +35,7 @@ pub mod pipeline;
 #[cfg(feature = "python")]
 mod python;
 pub mod sampler;
+pub mod vla;
 pub mod vlm;
 pub(crate) mod weights;
 

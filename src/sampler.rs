@@ -181,9 +181,25 @@ pub fn check_request(
     noise: &Noise,
     opts: &SampleOptions,
 ) -> Result<Request> {
-    let info = &spec.info;
     obs.validate()?;
     spec.check_observation(obs)?;
+    if opts.guidance.kind == GuidanceKind::Cfg {
+        opts.guidance.validate(&spec.info)?;
+        spec.check_uncond(obs)?;
+    }
+    check_chunk(&spec.info, obs.batch, noise, opts)
+}
+
+/// The checks of [`check_request`] that need no observation, only its batch size B: the guidance
+/// against the model, the step count, the rows (B × ensemble draws), the noise's shape and
+/// values, the prior's and WNG noise's shapes. Callers that build the observation later (the
+/// whole-policy door, [`crate::vla`], whose prefix is computed) run it before any device work.
+pub fn check_chunk(
+    info: &ModelInfo,
+    obs_batch: usize,
+    noise: &Noise,
+    opts: &SampleOptions,
+) -> Result<Request> {
     let g = &opts.guidance;
     g.validate(info)?;
     let steps = opts.steps.unwrap_or(info.default_steps);
@@ -193,16 +209,13 @@ pub fn check_request(
     if steps > MAX_STEPS {
         return Err(Error::InvalidArgument(format!("steps must be at most {MAX_STEPS}, found {steps}")));
     }
-    if g.kind == GuidanceKind::Cfg {
-        spec.check_uncond(obs)?;
-    }
     let draws = if g.kind == GuidanceKind::Ensemble { g.n } else { 1 };
-    let batch = draws * obs.batch;
+    let batch = draws * obs_batch;
     if batch > MAX_BATCH {
         let what = if draws > 1 {
-            format!("{} observations × {draws} draws", obs.batch)
+            format!("{obs_batch} observations × {draws} draws")
         } else {
-            format!("{} observations", obs.batch)
+            format!("{obs_batch} observations")
         };
         return Err(Error::InvalidArgument(format!(
             "a chunk of {what} = {batch} rows exceeds the limit of {MAX_BATCH}"
@@ -226,7 +239,7 @@ pub fn check_request(
         }
     }
     if let Some(p) = &opts.prior {
-        p.check(obs.batch, t, a)?;
+        p.check(obs_batch, t, a)?;
     }
     if let (GuidanceKind::Wng, Some(v)) = (g.kind, &opts.wng_noise) {
         let len = wng_len(info, steps, g.blocks.len(), batch);

@@ -190,116 +190,9 @@ impl VlmModel {
     }
 
     /// Checks a pass's inputs against the model, before any device work; every failure names
-    /// the tensor, item, camera and value.
+    /// the tensor, item, camera and value ([`check_inputs`]).
     pub fn check(&self, x: &PrefixInputs) -> Result<()> {
-        let bad = |m: String| Err(Error::Observation(m));
-        let (b, c, h, w, l) = (x.batch, x.cameras, x.height, x.width, x.lang_len);
-        if b == 0 || c == 0 {
-            return bad(format!(
-                "the prefix needs at least one item and one camera, got batch {b}, cameras {c}"
-            ));
-        }
-        if b > crate::sampler::MAX_BATCH || c > 64 || l > 1 << 16 {
-            return bad(format!(
-                "batch {b}, cameras {c} or language length {l} is beyond the supported bounds ({}, 64, 65536)",
-                crate::sampler::MAX_BATCH
-            ));
-        }
-        self.config.check_image_size(h, w).map_err(Error::Observation)?;
-        let img = 3 * h * w;
-        if Some(x.images.len()) != b.checked_mul(c).and_then(|n| n.checked_mul(img)) {
-            return bad(format!(
-                "images hold {} values, expected [B = {b}, cameras = {c}, 3, {h}, {w}]",
-                x.images.len()
-            ));
-        }
-        if x.image_masks.len() != b * c {
-            return bad(format!(
-                "image_masks hold {} values, expected [B = {b}, cameras = {c}]",
-                x.image_masks.len()
-            ));
-        }
-        if x.tokens.len() != b * l || x.token_mask.len() != b * l {
-            return bad(format!(
-                "tokens hold {} and token_mask {} values, expected [B = {b}, L = {l}]",
-                x.tokens.len(),
-                x.token_mask.len()
-            ));
-        }
-        for (i, chunk) in x.images.chunks(img).enumerate() {
-            if !x.image_masks[i] {
-                continue;
-            }
-            if let Some(p) = chunk.iter().position(|v| !v.is_finite()) {
-                return bad(format!(
-                    "images[item {}, camera {}] has a non-finite value {} at [{}, {}, {}]",
-                    i / c,
-                    i % c,
-                    chunk[p],
-                    p / (h * w),
-                    p / w % h,
-                    p % w
-                ));
-            }
-        }
-        let vocab = self.vocab_size();
-        for (i, (&t, &m)) in x.tokens.iter().zip(x.token_mask).enumerate() {
-            if m && (t < 0 || t as u64 >= vocab as u64) {
-                return bad(format!(
-                    "tokens[item {}, {}] = {t} is not a token id of the VLM's vocabulary (0..{vocab})",
-                    i / l.max(1),
-                    i % l.max(1)
-                ));
-            }
-        }
-        let kind = self.config.kind;
-        let max_state = match self.config.prefix {
-            PrefixStyle::SmolVla { max_state_dim, .. } => Some(max_state_dim),
-            PrefixStyle::Pi0 => None,
-        };
-        match (kind, x.state) {
-            (ExpertKind::Pi05, Some(_)) => {
-                return bad("π0.5 takes no state: its state is binned into the prompt's tokens".into())
-            }
-            (ExpertKind::Pi05, None) => {}
-            (_, None) => {
-                let why =
-                    if kind == ExpertKind::SmolVla { "its last prefix token" } else { "the expert's suffix" };
-                return bad(format!("{} needs the normalised state [B, state_dim] ({why})", kind.name()));
-            }
-            (_, Some(s)) => {
-                if s.is_empty() || !s.len().is_multiple_of(b) {
-                    return bad(format!("state holds {} values, expected [B = {b}, state_dim ≥ 1]", s.len()));
-                }
-                let sd = s.len() / b;
-                if let Some(m) = max_state.filter(|&m| sd > m) {
-                    return bad(format!("state has {sd} dims, wider than the model's max_state_dim {m}"));
-                }
-                if let Some(p) = s.iter().position(|v| !v.is_finite()) {
-                    return bad(format!("state[item {}, {}] is {}", p / sd, p % sd, s[p]));
-                }
-            }
-        }
-        if let PrefixStyle::Pi0 = self.config.prefix {
-            for i in 0..b {
-                let any = x.image_masks[i * c..(i + 1) * c].iter().any(|&m| m)
-                    || x.token_mask[i * l..(i + 1) * l].iter().any(|&m| m);
-                if !any {
-                    return bad(format!(
-                        "item {i} has no valid prefix token (every camera masked and no language token)"
-                    ));
-                }
-            }
-        }
-        if let PrefixStyle::SmolVla { special_tokens: Some(s), .. } = self.config.prefix {
-            if s.fake_image.max(s.global_image) >= vocab {
-                return Err(Error::InvalidArgument(format!(
-                    "the image special tokens' ids {} / {} are outside the {vocab}-token embedding table",
-                    s.fake_image, s.global_image
-                )));
-            }
-        }
-        Ok(())
+        check_inputs(&self.config, self.vocab_size(), x)
     }
 
     fn plan(&self, x: &PrefixInputs) -> Plan {
@@ -511,6 +404,117 @@ impl VlmModel {
             _ => Ok(obs),
         }
     }
+}
+
+/// Checks one prefix pass's inputs against a VLM config whose embedding table has `vocab` rows,
+/// before any device work (on a loaded [`VlmModel`] or an opened [`VlmCheckpoint`]); every failure
+/// names the tensor, item, camera and value.
+pub fn check_inputs(config: &VlmConfig, vocab: usize, x: &PrefixInputs) -> Result<()> {
+    let bad = |m: String| Err(Error::Observation(m));
+    let (b, c, h, w, l) = (x.batch, x.cameras, x.height, x.width, x.lang_len);
+    if b == 0 || c == 0 {
+        return bad(format!("the prefix needs at least one item and one camera, got batch {b}, cameras {c}"));
+    }
+    if b > crate::sampler::MAX_BATCH || c > 64 || l > 1 << 16 {
+        return bad(format!(
+            "batch {b}, cameras {c} or language length {l} is beyond the supported bounds ({}, 64, 65536)",
+            crate::sampler::MAX_BATCH
+        ));
+    }
+    config.check_image_size(h, w).map_err(Error::Observation)?;
+    let img = 3 * h * w;
+    if Some(x.images.len()) != b.checked_mul(c).and_then(|n| n.checked_mul(img)) {
+        return bad(format!(
+            "images hold {} values, expected [B = {b}, cameras = {c}, 3, {h}, {w}]",
+            x.images.len()
+        ));
+    }
+    if x.image_masks.len() != b * c {
+        return bad(format!(
+            "image_masks hold {} values, expected [B = {b}, cameras = {c}]",
+            x.image_masks.len()
+        ));
+    }
+    if x.tokens.len() != b * l || x.token_mask.len() != b * l {
+        return bad(format!(
+            "tokens hold {} and token_mask {} values, expected [B = {b}, L = {l}]",
+            x.tokens.len(),
+            x.token_mask.len()
+        ));
+    }
+    for (i, chunk) in x.images.chunks(img).enumerate() {
+        if !x.image_masks[i] {
+            continue;
+        }
+        if let Some(p) = chunk.iter().position(|v| !v.is_finite()) {
+            return bad(format!(
+                "images[item {}, camera {}] has a non-finite value {} at [{}, {}, {}]",
+                i / c,
+                i % c,
+                chunk[p],
+                p / (h * w),
+                p / w % h,
+                p % w
+            ));
+        }
+    }
+    for (i, (&t, &m)) in x.tokens.iter().zip(x.token_mask).enumerate() {
+        if m && (t < 0 || t as u64 >= vocab as u64) {
+            return bad(format!(
+                "tokens[item {}, {}] = {t} is not a token id of the VLM's vocabulary (0..{vocab})",
+                i / l.max(1),
+                i % l.max(1)
+            ));
+        }
+    }
+    let kind = config.kind;
+    let max_state = match config.prefix {
+        PrefixStyle::SmolVla { max_state_dim, .. } => Some(max_state_dim),
+        PrefixStyle::Pi0 => None,
+    };
+    match (kind, x.state) {
+        (ExpertKind::Pi05, Some(_)) => {
+            return bad("π0.5 takes no state: its state is binned into the prompt's tokens".into())
+        }
+        (ExpertKind::Pi05, None) => {}
+        (_, None) => {
+            let why =
+                if kind == ExpertKind::SmolVla { "its last prefix token" } else { "the expert's suffix" };
+            return bad(format!("{} needs the normalised state [B, state_dim] ({why})", kind.name()));
+        }
+        (_, Some(s)) => {
+            if s.is_empty() || !s.len().is_multiple_of(b) {
+                return bad(format!("state holds {} values, expected [B = {b}, state_dim ≥ 1]", s.len()));
+            }
+            let sd = s.len() / b;
+            if let Some(m) = max_state.filter(|&m| sd > m) {
+                return bad(format!("state has {sd} dims, wider than the model's max_state_dim {m}"));
+            }
+            if let Some(p) = s.iter().position(|v| !v.is_finite()) {
+                return bad(format!("state[item {}, {}] is {}", p / sd, p % sd, s[p]));
+            }
+        }
+    }
+    if let PrefixStyle::Pi0 = config.prefix {
+        for i in 0..b {
+            let any = x.image_masks[i * c..(i + 1) * c].iter().any(|&m| m)
+                || x.token_mask[i * l..(i + 1) * l].iter().any(|&m| m);
+            if !any {
+                return bad(format!(
+                    "item {i} has no valid prefix token (every camera masked and no language token)"
+                ));
+            }
+        }
+    }
+    if let PrefixStyle::SmolVla { special_tokens: Some(s), .. } = config.prefix {
+        if s.fake_image.max(s.global_image) >= vocab {
+            return Err(Error::InvalidArgument(format!(
+                "the image special tokens' ids {} / {} are outside the {vocab}-token embedding table",
+                s.fake_image, s.global_image
+            )));
+        }
+    }
+    Ok(())
 }
 
 // Policies move between threads (the bindings do it): keep the prefix model `Send`.

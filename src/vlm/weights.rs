@@ -401,6 +401,16 @@ impl VlmCheckpoint {
     }
 
     /// Reads every tensor but the embedding table (which stays mapped) in its stored dtype.
+    /// Token ids the embedding table holds (the text model's vocabulary), from its header.
+    pub fn vocab_size(&self) -> usize {
+        self.embed.1
+    }
+
+    /// [`super::check_inputs`] against this checkpoint, before any weight is read.
+    pub fn check(&self, x: &super::PrefixInputs) -> Result<()> {
+        super::check_inputs(&self.config, self.vocab_size(), x)
+    }
+
     pub fn load(self) -> Result<VlmWeights> {
         let full: Vec<&str> = self.selected.iter().map(|(_, f)| f.as_str()).collect();
         let read = self.files.read(&full)?;

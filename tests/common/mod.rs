@@ -1,6 +1,8 @@
 //! Shared helpers of the integration tests: the golden cases made by `tools/make_fixtures.py`.
 #![allow(dead_code)]
 
+pub mod e2e;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
