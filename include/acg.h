@@ -1,5 +1,5 @@
 /* acg: the C API of the acg inference engine (flow-matching action heads of VLA policies with
- * Action Coherence Guidance). Generated from src/capi.rs by cbindgen; do not edit by hand.
+ * Action Coherence Guidance). Generated from src/bindings/capi.rs by cbindgen; do not edit by hand.
  *
  * Build:  cargo build --release   ->  target/release/libacg.so, target/release/libacg.a
  * Use:    cc app.c -Iinclude -Ltarget/release -lacg -lm

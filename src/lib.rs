@@ -18,7 +18,7 @@
 //! binary. A controller embedding the library builds with `default-features = false`.
 
 pub mod backend;
-pub mod capi;
+pub mod bindings;
 pub mod checkpoint;
 pub mod cpu;
 pub mod device;
@@ -32,8 +32,6 @@ pub mod metrics;
 pub mod models;
 pub mod observation;
 pub mod pipeline;
-#[cfg(feature = "python")]
-mod python;
 pub mod sampler;
 pub mod vlm;
 pub(crate) mod weights;
@@ -47,6 +45,7 @@ pub mod sim;
 #[cfg(feature = "app")]
 pub mod synthetic;
 
+pub use bindings::capi;
 pub use error::{Error, ErrorClass, Result};
 pub use guidance::{Guidance, GuidanceKind, GuidanceParams};
 pub use models::{HeadConfig, ModelInfo, ModelSpec, ModelWeights};

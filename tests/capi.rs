@@ -1,4 +1,4 @@
-//! The C ABI (src/capi.rs, include/acg.h) called as C calls it: raw pointers, status codes, the
+//! The C ABI (src/bindings/capi.rs, include/acg.h) called as C calls it: raw pointers, status codes, the
 //! thread's last error. The C compiler's side (header, symbols, the example under valgrind) is
 //! checked by .ci/run.
 

@@ -1,4 +1,4 @@
-"""Type stubs of the native module acg._acg (src/python.rs)."""
+"""Type stubs of the native module acg._acg (src/bindings/python.rs)."""
 
 from os import PathLike
 from typing import Any, Dict, List, Literal, Optional, Sequence, Union

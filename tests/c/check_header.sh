@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # include/acg.h against the code and the built library:
-#  1. the committed header is what cbindgen generates from src/capi.rs today (signatures, struct
-#     layouts, enum values: any drift fails);
+#  1. the committed header is what cbindgen generates from src/bindings/capi.rs today (signatures,
+#     struct layouts, enum values: any drift fails);
 #  2. every function the header declares is exported by target/release/libacg.so and libacg.a, and
 #     every exported acg_* function is declared;
 #  3. a C file that includes the header and takes the address of every declared function compiles
@@ -12,9 +12,9 @@ lib=target/release/libacg.so
 tmp="$(mktemp -d)"
 trap 'rm -rf "$tmp"' EXIT
 
-cbindgen --quiet --config cbindgen.toml --output "$tmp/acg.h" src/capi.rs
+cbindgen --quiet --config cbindgen.toml --output "$tmp/acg.h" src/bindings/capi.rs
 if ! diff -u include/acg.h "$tmp/acg.h"; then
-  echo "include/acg.h is stale: run  cbindgen --config cbindgen.toml --output include/acg.h src/capi.rs" >&2
+  echo "include/acg.h is stale: run  cbindgen --config cbindgen.toml --output include/acg.h src/bindings/capi.rs" >&2
   exit 1
 fi
 
