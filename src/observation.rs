@@ -592,13 +592,18 @@ fn write_tensors(path: &Path, ts: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)>) -> Re
     crate::io::write_atomic(path, &bytes)
 }
 
-fn parse<'a>(path: &Path, bytes: &'a [u8]) -> Result<SafeTensors<'a>> {
+pub(crate) fn parse<'a>(path: &Path, bytes: &'a [u8]) -> Result<SafeTensors<'a>> {
     crate::weights::check_header(path, bytes)?;
     SafeTensors::deserialize(bytes)
         .map_err(|e| Error::checkpoint(path, format!("not a readable safetensors file: {e}")))
 }
 
-fn float_tensor(path: &Path, st: &SafeTensors, name: &str, rank: usize) -> Result<(Vec<f32>, Vec<usize>)> {
+pub(crate) fn float_tensor(
+    path: &Path,
+    st: &SafeTensors,
+    name: &str,
+    rank: usize,
+) -> Result<(Vec<f32>, Vec<usize>)> {
     let v = st.tensor(name).map_err(|_| {
         let names: Vec<String> = st.names().into_iter().map(crate::error::escape).collect();
         Error::tensor(path, name, format!("missing (file has: {})", names.join(", ")))
@@ -644,7 +649,7 @@ fn int_tensor(path: &Path, st: &SafeTensors, name: &str) -> Result<Vec<i64>> {
 }
 
 /// A 2-D mask of bool, u8, i32 or i64 (non-zero = true) of `shape`, described as `what`.
-fn mask_tensor(
+pub(crate) fn mask_tensor(
     path: &Path,
     st: &SafeTensors,
     name: &str,

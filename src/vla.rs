@@ -271,6 +271,11 @@ impl VlaPolicy {
         &self.policy
     }
 
+    /// The expert and its VLM, e.g. to sample from a prefix OBS of one's own.
+    pub fn policy_mut(&mut self) -> &mut AnyPolicy {
+        &mut self.policy
+    }
+
     pub fn pipeline(&self) -> &InputPipeline {
         &self.pipeline
     }

@@ -1,4 +1,4 @@
-//! The `acg` command line: sample, info, bench, eval, demo.
+//! The `acg` command line: sample, act, info, bench, eval, demo.
 //!
 //! Every command checks everything it can before it computes or prints anything: the arguments
 //! against their limits, the checkpoint, the inputs, the request against the model, and that each
@@ -8,6 +8,7 @@
 //! This file holds the clap definitions and the dispatch; each command lives in its own file, and
 //! the argument groups shared by several commands (device, guidance, prior) in [`args`].
 
+mod act;
 mod args;
 mod bench;
 mod demo;
@@ -79,6 +80,9 @@ enum Cmd {
         #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
         dt: f64,
     },
+    /// The whole SmolVLA / π0 / π0.5 policy of a LeRobot saved-policy folder: camera images, the
+    /// task and the state in robot units → one chunk of actions in robot units.
+    Act(act::ActArgs),
     /// Describe a checkpoint.
     Info {
         /// Checkpoint folder.
@@ -192,6 +196,7 @@ fn cli_command() -> clap::Command {
     );
     Cli::command()
         .mut_subcommand("sample", |c| c.after_help(help.clone()))
+        .mut_subcommand("act", |c| c.after_help(help.clone()))
         .mut_subcommand("bench", |c| c.after_help(help.clone()))
         .mut_subcommand("eval", |c| c.after_help(eval_help))
 }
@@ -251,6 +256,7 @@ fn run(cmd: Cmd) -> Result<()> {
         Cmd::Sample { model, input, out, noise, seed, steps, g, prior, dev, dt } => {
             sample::sample(&model, &input, &out, noise.as_deref(), seed, steps, &g, &prior, &dev, dt)
         }
+        Cmd::Act(a) => act::act(&a),
         Cmd::Info { model } => info::info(&model),
         Cmd::Bench { model, synthetic, dev, g, steps, vl_tokens, batch, reps, json } => bench::bench(
             model.as_deref(),

@@ -146,7 +146,7 @@ pub(super) fn sample(
     Ok(())
 }
 
-fn describe_guidance(g: &Guidance) -> String {
+pub(super) fn describe_guidance(g: &Guidance) -> String {
     match g.kind {
         GuidanceKind::Vanilla => "no guidance".into(),
         GuidanceKind::Incoherent => format!("identity attention in blocks {:?}", g.blocks),

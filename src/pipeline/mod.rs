@@ -19,6 +19,7 @@
 
 pub mod cameras;
 pub mod image;
+pub mod obs_file;
 pub mod processor;
 pub mod tokenize;
 
