@@ -397,3 +397,30 @@ fn bad_obs_files_are_one_line() {
     let (_, shape) = read_actions(&out);
     assert_eq!(shape, [2, c.noise_shape[1], c.action_dim]);
 }
+
+/// `acg act` and the library's `VlaPolicy::select_action` (which the Python and C doors call) give
+/// the same actions on the same inputs, bit for bit.
+#[test]
+fn act_and_the_library_agree_exactly() {
+    use acg::vla::{VlaOptions, VlaPolicy};
+    use acg::{Guidance, Noise, SampleOptions};
+    let tmp = tempfile::tempdir().unwrap();
+    for family in ["smolvla", "pi05"] {
+        let c = e2e_cases(family).into_iter().find(|c| c.name == "b1").unwrap();
+        let noise = noise_file(tmp.path(), &c);
+        let out = tmp.path().join(format!("{family}.safetensors"));
+        let mut a = png_args(&c, &noise, &out);
+        a.extend(acg_flags(&c));
+        ok(&run(&a));
+        let (cli, _) = read_actions(&out);
+        let device = acg::device::parse_device("cpu", "f32").unwrap();
+        let mut p = VlaPolicy::open(&c.folder, &VlaOptions { device, ..Default::default() }).unwrap();
+        let opts = SampleOptions {
+            steps: Some(c.steps),
+            guidance: Guidance::acg(c.acg_scale, c.acg_blocks.clone()),
+            ..Default::default()
+        };
+        let lib = p.select_action(&c.raw(), &Noise::Given(c.noise.clone()), &opts).unwrap().actions.data;
+        assert_eq!(cli, lib, "{family}: acg act and VlaPolicy differ");
+    }
+}
