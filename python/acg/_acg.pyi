@@ -32,7 +32,12 @@ class Policy:
         model_dir: Union[str, PathLike[str]],
         device: Device = "cpu",
         precision: Precision = "f32",
-    ) -> None: ...
+        *,
+        tokenizer: Optional[Union[str, PathLike[str]]] = None,
+    ) -> None:
+        """A LeRobot saved policy (SmolVLA, π0, π0.5 with its VLM, processor files and tokenizer)
+        loads whole, for select_action; any other folder as its action head alone."""
+        ...
     def sample(
         self,
         vl_embeds: ArrayLike,
@@ -83,6 +88,34 @@ class Policy:
         """SmolVLA / π0 / π0.5: one action chunk per observation from the VLM prefix's per-layer
         K/V cache ([L, B, P, G, d] keys and values, [B, P] mask; π0's state [B, state_dim]),
         float32 [B, T, A]."""
+        ...
+    def select_action(
+        self,
+        images: Dict[str, ArrayLike],
+        task: Optional[Union[str, Sequence[str]]] = None,
+        state: Optional[ArrayLike] = None,
+        *,
+        tokens: Optional[ArrayLike] = None,
+        token_mask: Optional[ArrayLike] = None,
+        image_padding: Optional[Dict[str, ArrayLike]] = None,
+        noise: Optional[ArrayLike] = None,
+        seed: Optional[int] = None,
+        steps: Optional[int] = None,
+        guidance: Guidance = "acg",
+        scale: Optional[float] = None,
+        blocks: Optional[Sequence[int]] = None,
+        sigma: Optional[float] = None,
+        n: Optional[int] = None,
+        truncate_task: bool = False,
+    ) -> npt.NDArray[np.float32]:
+        """The whole saved policy: images {name: uint8 HWC [H, W, 3] or float CHW [3, H, W] in
+        [0, 1], optionally batched [B, …]}, the task (str or B strings), the state in robot units
+        ([state_dim] or [B, state_dim]) → float32 actions [B, T, A_out] in robot units, as LeRobot's
+        select_action path computes them (the whole chunk it queues)."""
+        ...
+    def last_timings(self) -> Optional[Dict[str, Any]]:
+        """The last select_action chunk's milliseconds: prepare_ms, prefix_ms, loop_ms, post_ms,
+        total_ms and prefix_stages {host_ms, vision_ms, connector_ms, lm_ms, readback_ms}."""
         ...
     @property
     def config(self) -> Dict[str, Any]: ...

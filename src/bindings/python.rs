@@ -5,7 +5,9 @@
 //! CLI's defaults), and errors become Python exceptions by [`Error::class`], carrying the CLI's
 //! message. The GIL is released while a chunk is sampled. `Policy.sample` takes GR00T
 //! observations; `Policy.sample_prefix` the prefix-KV experts' (SmolVLA, π0, π0.5), whose prefix
-//! cache is copied into the observation once per call.
+//! cache is copied into the observation once per call; `Policy.select_action` the whole SmolVLA /
+//! π0 / π0.5 policy of a LeRobot saved-policy folder ([`VlaPolicy`]: camera images, task, state in
+//! robot units → actions in robot units), with `Policy.last_timings()` for where its time went.
 
 use std::path::PathBuf;
 use std::sync::{Mutex, OnceLock};
@@ -27,7 +29,9 @@ use crate::error::{Error, ErrorClass};
 use crate::guidance::{Guidance, GuidanceKind, GuidanceParams, DEFAULT_SCALE};
 use crate::models::ModelInfo;
 use crate::observation::Observation;
+use crate::pipeline::{CameraFrames, Image, Overflow, RawObservation, Task};
 use crate::sampler::{Actions, Noise, Prior, SampleOptions};
+use crate::vla::{ChunkTimings, VlaCheckpoint, VlaPolicy};
 
 /// The engine error as the Python exception of its class, with the CLI's message.
 fn to_py(e: Error) -> PyErr {
@@ -206,7 +210,12 @@ struct CallRecord {
 /// calls on one policy from several threads are serialised by a lock.
 #[pyclass(module = "acg", name = "Policy", frozen)]
 struct PyPolicy {
-    inner: Mutex<AnyPolicy>,
+    inner: Mutex<Inner>,
+    /// Why the folder is not a whole saved policy (`select_action` says it), when it is not.
+    not_whole: Option<String>,
+    /// The whole policy's cameras and robot action width (`config`).
+    whole: Option<(Vec<String>, usize)>,
+    last_timings: Mutex<Option<ChunkTimings>>,
     info: ModelInfo,
     /// (vl_width, max_state_dim, hidden_size, embedding_dim) of a GR00T head.
     dims: Option<(usize, usize, usize, usize)>,
@@ -214,23 +223,74 @@ struct PyPolicy {
     last_call: Mutex<Option<CallRecord>>,
 }
 
+/// The action head alone, or the whole saved policy (which holds its head).
+// One per Python object: the size difference is irrelevant.
+#[allow(clippy::large_enum_variant)]
+enum Inner {
+    Head(AnyPolicy),
+    Whole(VlaPolicy),
+}
+
+impl Inner {
+    fn policy(&mut self) -> &mut AnyPolicy {
+        match self {
+            Inner::Head(p) => p,
+            Inner::Whole(v) => v.policy_mut(),
+        }
+    }
+}
+
 #[pymethods]
 impl PyPolicy {
     #[new]
-    #[pyo3(signature = (model_dir, device = "cpu", precision = "f32"))]
-    fn new(py: Python<'_>, model_dir: PathBuf, device: &str, precision: &str) -> PyResult<Self> {
+    #[pyo3(signature = (model_dir, device = "cpu", precision = "f32", *, tokenizer = None))]
+    fn new(
+        py: Python<'_>,
+        model_dir: PathBuf,
+        device: &str,
+        precision: &str,
+        tokenizer: Option<PathBuf>,
+    ) -> PyResult<Self> {
         let d = parse_device(device, precision).map_err(to_py)?;
-        let (inner, note) =
-            py.detach(|| AnyPolicy::open_with(&model_dir, d.choice, &d.gpu, &d.cpu)).map_err(to_py)?;
+        // A LeRobot saved policy (SmolVLA, π0, π0.5 with its VLM, processor files, tokenizer) is
+        // loaded whole, for select_action; anything else as its action head alone, unless a
+        // tokenizer was given (the caller asked for the whole policy).
+        let (inner, note, not_whole) = py
+            .detach(|| match VlaCheckpoint::open(&model_dir, tokenizer.as_deref()) {
+                Ok(ck) => ck.load(&d).map(|v| {
+                    let note = v.device_note().map(str::to_string);
+                    (Inner::Whole(v), note, None)
+                }),
+                Err(e) if tokenizer.is_some() => Err(e),
+                Err(why) => AnyPolicy::open_with(&model_dir, d.choice, &d.gpu, &d.cpu)
+                    .map(|(p, note)| (Inner::Head(p), note, Some(why.to_string().replace('\n', " ")))),
+            })
+            .map_err(to_py)?;
         if let Some(n) = note {
             let msg = std::ffi::CString::new(n.replace('\0', " "))?;
             PyErr::warn(py, py.get_type::<PyRuntimeWarning>().as_any(), &msg, 1)?;
         }
-        let info = inner.info().clone();
+        let (head, whole) = match &inner {
+            Inner::Head(p) => (p, None),
+            Inner::Whole(v) => {
+                let cams = v.pipeline().camera_set.names().into_iter().map(String::from).collect();
+                (v.policy(), Some((cams, v.action_dim())))
+            }
+        };
+        let info = head.info().clone();
         let dims =
-            inner.config().map(|c| (c.vl_width(), c.state_width(), c.hidden_size, c.input_embedding_dim));
-        let device = inner.device_name();
-        Ok(PyPolicy { inner: Mutex::new(inner), info, dims, device, last_call: Mutex::new(None) })
+            head.config().map(|c| (c.vl_width(), c.state_width(), c.hidden_size, c.input_embedding_dim));
+        let device = head.device_name();
+        Ok(PyPolicy {
+            inner: Mutex::new(inner),
+            not_whole,
+            whole,
+            last_timings: Mutex::new(None),
+            info,
+            dims,
+            device,
+            last_call: Mutex::new(None),
+        })
     }
 
     /// Samples one action chunk per observation; returns a float32 array ``[B, T, A]``.
@@ -441,6 +501,269 @@ impl PyPolicy {
         actions_array(py, result)
     }
 
+    /// One action chunk per observation from the whole saved policy (SmolVLA, π0, π0.5: a LeRobot
+    /// ``save_pretrained`` folder with its VLM, processor files and ``tokenizer.json``), as LeRobot's
+    /// ``select_action`` path computes it — preprocessor, VLM prefix, the expert's sampling with
+    /// any guidance, postprocessor: float32 ``[B, T, A_out]`` in robot units (the whole chunk that
+    /// ``select_action`` queues; A_out = ``config["robot_action_dim"]``).
+    ///
+    /// - ``images``: ``{name: array}``, one per camera (``name`` as in ``observation.images.name``
+    ///   of the config's ``input_features``; ``config["cameras"]`` lists them): uint8 HWC
+    ///   ``[H, W, 3]`` (a camera frame) or float CHW ``[3, H, W]`` in [0, 1] (what LeRobot's
+    ///   preprocessor takes), or batched ``[B, …]``. A camera left out is an empty camera, as
+    ///   upstream.
+    /// - ``task``: the instruction, a string (every item) or a list of B strings; or give your own
+    ///   ``tokens`` (integer ``[B, L]``) and ``token_mask`` (bool/int ``[B, L]``) instead.
+    /// - ``state``: float ``[state_dim]`` or ``[B, state_dim]`` in robot units.
+    /// - ``image_padding``: optional ``{name: bool [B]}`` (SmolVLA: false = that item has no image).
+    /// - ``noise``: float ``[B, T, max_action_dim]`` (the draw LeRobot's ``sample_actions`` makes),
+    ///   or ``seed`` (default 0); ``steps``, ``guidance``, ``scale``, ``blocks``, ``sigma``, ``n`` as in
+    ///   ``sample`` (``cfg`` and a prior are not available here).
+    /// - ``truncate_task``: cut a task longer than the tokenizer's max length as LeRobot does
+    ///   (default: ``ValueError``).
+    ///
+    /// ``last_timings()`` then says where the chunk's time went. The GIL is released while it runs.
+    #[pyo3(signature = (images, task=None, state=None, *, tokens=None, token_mask=None, image_padding=None,
+        noise=None, seed=None, steps=None, guidance="acg", scale=None, blocks=None, sigma=None, n=None,
+        truncate_task=false))]
+    #[allow(clippy::too_many_arguments)]
+    fn select_action<'py>(
+        &self,
+        py: Python<'py>,
+        images: &Bound<'py, PyDict>,
+        task: Option<&Bound<'py, PyAny>>,
+        state: Option<&Bound<'py, PyAny>>,
+        tokens: Option<&Bound<'py, PyAny>>,
+        token_mask: Option<&Bound<'py, PyAny>>,
+        image_padding: Option<&Bound<'py, PyDict>>,
+        noise: Option<&Bound<'py, PyAny>>,
+        seed: Option<i128>,
+        steps: Option<i128>,
+        guidance: &str,
+        scale: Option<f64>,
+        blocks: Option<Vec<i128>>,
+        sigma: Option<f64>,
+        n: Option<i128>,
+        truncate_task: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        if let Some(why) = &self.not_whole {
+            return Err(value_error(format!(
+                "select_action needs a whole saved policy (SmolVLA, π0, π0.5 with its VLM, processor files and tokenizer), and this folder is not one: {why}"
+            )));
+        }
+        let g = resolve_guidance(&self.info, guidance, scale, blocks, sigma, n)?;
+        let steps = non_negative(steps, "steps", usize::MAX as u128)?.map(|v| v as usize);
+        let seed = non_negative(seed, "seed", u64::MAX as u128)?.map(|v| v as u64);
+        // The batch: from batched images or a 2-D state (they must agree), else 1.
+        let mut batch: Option<(usize, String)> = None;
+        let mut agree = |b: usize, what: &str| -> PyResult<()> {
+            match &batch {
+                Some((want, first)) if *want != b => {
+                    Err(value_error(format!("{what} has batch {b}, but {first} has {want}")))
+                }
+                Some(_) => Ok(()),
+                None => {
+                    batch = Some((b, what.to_string()));
+                    Ok(())
+                }
+            }
+        };
+        let mut cams: Vec<(String, Vec<Image<'static>>)> = Vec::new();
+        for (k, v) in images.iter() {
+            let name: String =
+                k.extract().map_err(|_| value_error("images: keys must be camera names (str)".into()))?;
+            let what = format!("images[{name:?}]");
+            let arr = as_ndarray(&v, &what, b"uf", "uint8 HWC [H, W, 3] or float CHW [3, H, W]")?;
+            let frames = if arr.dtype().kind() == b'u' {
+                if arr.dtype().itemsize() != 1 {
+                    return Err(value_error(format!(
+                        "{what}: integer images must be uint8, found dtype {}",
+                        arr.dtype().str()?
+                    )));
+                }
+                let a = contiguous_as::<u8>(arr.as_any())?;
+                let shape = a.shape().to_vec();
+                let (b, h, w) = match shape[..] {
+                    [h, w, 3] => (None, h, w),
+                    [b, h, w, 3] => (Some(b), h, w),
+                    _ => {
+                        return Err(value_error(format!(
+                            "{what}: uint8 images are HWC [H, W, 3] or [B, H, W, 3], found shape {}",
+                            py_shape(&shape)
+                        )))
+                    }
+                };
+                let r = a.try_readonly().map_err(|e| value_error(format!("{what}: {e}")))?;
+                let data = r.as_slice().map_err(|e| value_error(format!("{what}: {e}")))?;
+                let per = h * w * 3;
+                let count = b.unwrap_or(1);
+                if let Some(b) = b {
+                    agree(b, &what)?;
+                }
+                (0..count)
+                    .map(|i| {
+                        Image::u8_hwc(
+                            data[i * per..(i + 1) * per].to_vec(),
+                            h,
+                            w,
+                            &format!("camera `{name}`"),
+                        )
+                    })
+                    .collect::<crate::Result<Vec<_>>>()
+                    .map_err(to_py)?
+            } else {
+                let a = f32_input(&v, &what, None)?;
+                let shape = a.shape().to_vec();
+                let (b, h, w) = match shape[..] {
+                    [3, h, w] => (None, h, w),
+                    [b, 3, h, w] => (Some(b), h, w),
+                    _ => {
+                        return Err(value_error(format!(
+                        "{what}: float images are CHW [3, H, W] or [B, 3, H, W] in [0, 1], found shape {}",
+                        py_shape(&shape)
+                    )))
+                    }
+                };
+                let data = slice(&a, &what)?;
+                let per = 3 * h * w;
+                let count = b.unwrap_or(1);
+                if let Some(b) = b {
+                    agree(b, &what)?;
+                }
+                (0..count)
+                    .map(|i| {
+                        Image::f32_chw(
+                            data[i * per..(i + 1) * per].to_vec(),
+                            h,
+                            w,
+                            &format!("camera `{name}`"),
+                        )
+                    })
+                    .collect::<crate::Result<Vec<_>>>()
+                    .map_err(to_py)?
+            };
+            cams.push((name, frames));
+        }
+        let state = match state {
+            None => None,
+            Some(x) => {
+                let a = f32_input(x, "state", None)?;
+                match a.shape() {
+                    [_] => {}
+                    [b, _] => agree(*b, "state")?,
+                    s => {
+                        return Err(value_error(format!(
+                            "state: expected [state_dim] or [B, state_dim], found shape {}",
+                            py_shape(s)
+                        )))
+                    }
+                }
+                Some(slice(&a, "state")?.to_vec())
+            }
+        };
+        let task = match (task, tokens, token_mask) {
+            (Some(_), Some(_), _) | (Some(_), _, Some(_)) => {
+                return Err(value_error("give task or tokens + token_mask, not both".into()))
+            }
+            (Some(t), None, None) => {
+                if let Ok(one) = t.extract::<String>() {
+                    Task::Text(vec![one])
+                } else {
+                    let list: Vec<String> = t
+                        .extract()
+                        .map_err(|_| value_error("task: expected a string or a list of strings".into()))?;
+                    agree(list.len(), "task")?;
+                    Task::Text(list)
+                }
+            }
+            (None, Some(ids), Some(mask)) => {
+                let (ids, shape) = int_input(ids, "tokens", b"iu", "an integer array", 2, "[B, L]")?;
+                let (m, ms) = int_input(mask, "token_mask", b"biu", "a bool or integer array", 2, "[B, L]")?;
+                if ms != shape {
+                    return Err(value_error(format!(
+                        "token_mask: shape {} must equal the shape of tokens, {}",
+                        py_shape(&ms),
+                        py_shape(&shape)
+                    )));
+                }
+                agree(shape[0], "tokens")?;
+                Task::Tokens { ids, mask: m.into_iter().map(|x| x != 0).collect(), len: shape[1] }
+            }
+            (None, None, None) => {
+                return Err(value_error("no task: give task=\"…\" (or tokens and token_mask)".into()))
+            }
+            _ => return Err(value_error("tokens and token_mask go together".into())),
+        };
+        let b = batch.as_ref().map_or(1, |x| x.0);
+        let task = match task {
+            Task::Text(t) if t.len() == 1 && b > 1 => Task::Text(vec![t[0].clone(); b]),
+            t => t,
+        };
+        let mut padding: Vec<(String, Vec<bool>)> = Vec::new();
+        if let Some(pd) = image_padding {
+            for (k, v) in pd.iter() {
+                let name: String = k
+                    .extract()
+                    .map_err(|_| value_error("image_padding: keys must be camera names".into()))?;
+                let (m, _) =
+                    int_input(&v, &format!("image_padding[{name:?}]"), b"biu", "a bool array", 1, "[B]")?;
+                padding.push((name, m.into_iter().map(|x| x != 0).collect()));
+            }
+        }
+        let mut cameras = Vec::new();
+        for (name, frames) in cams {
+            let pad = padding.iter().position(|(n, _)| *n == name).map(|i| padding.remove(i).1);
+            cameras.push(CameraFrames { name, frames, padding: pad });
+        }
+        if let Some((name, _)) = padding.first() {
+            return Err(value_error(format!("image_padding[{name:?}]: no image of that camera was given")));
+        }
+        let obs = RawObservation { batch: b, cameras, task, state };
+        let noise = noise_arg(&self.info, noise, seed, &g, b)?;
+        let opts = SampleOptions { steps, guidance: g, ..Default::default() };
+        let chunk = py.detach(|| {
+            let mut p = self.inner.lock().map_err(|_| {
+                PyRuntimeError::new_err(
+                    "this policy hit an internal error in an earlier call and cannot be used: load it again",
+                )
+            })?;
+            let Inner::Whole(v) = &mut *p else {
+                return Err(PyRuntimeError::new_err("internal: not a whole policy"));
+            };
+            v.pipeline_mut().overflow = if truncate_task { Overflow::Truncate } else { Overflow::Refuse };
+            v.select_action(&obs, &noise, &opts).map_err(to_py)
+        })?;
+        if let Ok(mut l) = self.last_timings.lock() {
+            *l = Some(chunk.timings);
+        }
+        actions_array(py, chunk.actions)
+    }
+
+    /// Where the last ``select_action`` chunk's time went, in milliseconds of wall clock, or None
+    /// before the first: ``prepare_ms`` (the input pipeline on the host), ``prefix_ms`` (the VLM
+    /// prefix), ``loop_ms`` (the expert's sampling loop with its guidance), ``post_ms``
+    /// (un-normalising), ``total_ms`` (their sum), and ``prefix_stages`` (``host_ms``,
+    /// ``vision_ms``, ``connector_ms``, ``lm_ms``, ``readback_ms``; on a GPU the device time is
+    /// all in ``readback_ms``).
+    fn last_timings<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let Some(t) = self.last_timings.lock().ok().and_then(|l| *l) else { return Ok(None) };
+        let d = PyDict::new(py);
+        d.set_item("prepare_ms", t.prepare_ms)?;
+        d.set_item("prefix_ms", t.prefix_ms)?;
+        d.set_item("loop_ms", t.loop_ms)?;
+        d.set_item("post_ms", t.post_ms)?;
+        d.set_item("total_ms", t.total_ms)?;
+        let s = PyDict::new(py);
+        let p = t.prefix_stages;
+        s.set_item("host_ms", p.host_ms)?;
+        s.set_item("vision_ms", p.vision_ms)?;
+        s.set_item("connector_ms", p.connector_ms)?;
+        s.set_item("lm_ms", p.lm_ms)?;
+        s.set_item("readback_ms", p.readback_ms)?;
+        d.set_item("prefix_stages", s)?;
+        Ok(Some(d))
+    }
+
     /// The model: ``variant``, ``family``, the dimensions (``horizon`` T, ``action_dim`` A,
     /// ``max_state_dim``, ``vl_width`` D, ``hidden_size``, ``embedding_dim``), ``default_steps``,
     /// ``num_embodiments``, ``num_blocks``, ``self_attention_blocks`` (the blocks ACG may perturb),
@@ -479,6 +802,12 @@ impl PyPolicy {
         def.set_item("blocks", PyList::new(py, &i.default_acg_blocks)?)?;
         d.set_item("acg_defaults", def)?;
         d.set_item("device", &self.device)?;
+        // The whole saved policy (select_action): its cameras and the actions' robot width.
+        d.set_item("end_to_end", self.whole.is_some())?;
+        if let Some((cams, a)) = &self.whole {
+            d.set_item("cameras", PyList::new(py, cams)?)?;
+            d.set_item("robot_action_dim", *a)?;
+        }
         Ok(d)
     }
 
@@ -535,7 +864,7 @@ impl PyPolicy {
                 )
             })?;
             let enter_ns = now_ns();
-            let r = p.sample(obs, noise, opts);
+            let r = p.policy().sample(obs, noise, opts);
             let exit_ns = now_ns();
             r.map(|a| (a, enter_ns, exit_ns)).map_err(to_py)
         })
