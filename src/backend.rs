@@ -1,5 +1,5 @@
-//! The operations every model family drives. The forward pass and the sampling schedule are written
-//! once in [`crate::model`] against this trait; the CPU backend executes each call eagerly, the GPU
+//! The operations every model family drives. Each family's forward pass ([`crate::models`]) and the
+//! sampling schedule ([`crate::sampler`]) are written once against this trait; the CPU backend executes each call eagerly, the GPU
 //! backend records them into one command buffer per chunk and runs them at [`Backend::read`].
 //!
 //! Tensors are handles into backend-owned storage: 2-D row-major `[rows, cols]` f32 activations.
@@ -271,7 +271,7 @@ impl AttnSpec {
     /// backends report as an error at the next read).
     pub fn check(&self, q: Tensor, k: Tensor, v: Tensor, out: Tensor) -> std::result::Result<(), String> {
         let s = self;
-        let bad = |m: String| Err(format!("internal: attention {s:?}: {m}"));
+        let bad = |m: String| Err(format!("attention {s:?}: {m}"));
         if s.heads == 0 || s.kv_heads == 0 || !s.heads.is_multiple_of(s.kv_heads) {
             return bad(format!("kv_heads {} does not divide heads {}", s.kv_heads, s.heads));
         }
@@ -337,8 +337,8 @@ pub fn check_linear_sizes(
     out_dim: usize,
 ) -> Result<()> {
     if weight.len() != count * in_dim * out_dim || bias.len() != count * out_dim {
-        return Err(Error::InvalidArgument(format!(
-            "internal: linear {count}×{in_dim}→{out_dim} given {} weights and {} biases",
+        return Err(Error::Internal(format!(
+            "linear {count}×{in_dim}→{out_dim} given {} weights and {} biases",
             weight.len(),
             bias.len()
         )));
@@ -445,7 +445,7 @@ pub mod checks {
     fn vector(what: &str, v: TableRow, n: usize) -> Result<(), String> {
         if v.row >= v.table.rows || v.col + n > v.table.cols {
             return Err(format!(
-                "internal: {what} reads {n} values from row {} column {} of a {}×{} tensor",
+                "{what} reads {n} values from row {} column {} of a {}×{} tensor",
                 v.row, v.col, v.table.rows, v.table.cols
             ));
         }
@@ -455,7 +455,7 @@ pub mod checks {
     pub fn norm(x: Tensor, rows: usize, n: &Norm, out: Tensor) -> Result<(), String> {
         if rows > x.rows || rows > out.rows || x.cols != out.cols {
             return Err(format!(
-                "internal: norm of {rows} rows of {}×{} into {}×{}",
+                "norm of {rows} rows of {}×{} into {}×{}",
                 x.rows, x.cols, out.rows, out.cols
             ));
         }
@@ -468,7 +468,7 @@ pub mod checks {
             n.modulation.map(|m| m.table),
         ];
         if tables.iter().flatten().any(|t| t.id == out.id) {
-            return Err("internal: a norm's weight, bias or modulation table is its output".into());
+            return Err("a norm's weight, bias or modulation table is its output".into());
         }
         if let NormScale::Weight(w) | NormScale::OnePlusWeight(w) = n.scale {
             vector("norm weight", w, x.cols)?;
@@ -505,7 +505,7 @@ pub mod checks {
             || row0 + rows > x.rows
         {
             return Err(format!(
-                "internal: rope on rows {row0}..{} of {heads} heads of a {}×{} tensor with a {}×{d} table",
+                "rope on rows {row0}..{} of {heads} heads of a {}×{} tensor with a {}×{d} table",
                 row0 + rows,
                 x.rows,
                 x.cols,
@@ -518,7 +518,7 @@ pub mod checks {
     pub fn gated_activation(x: Tensor, rows: usize, out: Tensor) -> Result<(), String> {
         if x.cols != 2 * out.cols || rows > x.rows || rows > out.rows || x.id == out.id {
             return Err(format!(
-                "internal: gated activation of {rows} rows of {}×{} into {}×{}",
+                "gated activation of {rows} rows of {}×{} into {}×{}",
                 x.rows, x.cols, out.rows, out.cols
             ));
         }
@@ -528,7 +528,7 @@ pub mod checks {
     pub fn scale(x: Tensor, rows: usize, factor: f32, out: Tensor) -> Result<(), String> {
         if x.cols != out.cols || rows > x.rows || rows > out.rows || !factor.is_finite() {
             return Err(format!(
-                "internal: scale of {rows} rows of {}×{} by {factor} into {}×{}",
+                "scale of {rows} rows of {}×{} by {factor} into {}×{}",
                 x.rows, x.cols, out.rows, out.cols
             ));
         }
@@ -550,7 +550,7 @@ pub mod checks {
             && images * (side / factor).pow(2) <= out.rows;
         if !ok {
             return Err(format!(
-                "internal: pixel shuffle of {images} grids of {side}×{side} by {factor} from {}×{} into {}×{}",
+                "pixel shuffle of {images} grids of {side}×{side} by {factor} from {}×{} into {}×{}",
                 x.rows, x.cols, out.rows, out.cols
             ));
         }
@@ -561,7 +561,7 @@ pub mod checks {
         if y.cols != dst.cols || rows > y.rows || rows > dst.rows || y.id == dst.id || gate.table.id == dst.id
         {
             return Err(format!(
-                "internal: gated residual of {rows} rows of {}×{} into {}×{}",
+                "gated residual of {rows} rows of {}×{} into {}×{}",
                 y.rows, y.cols, dst.rows, dst.cols
             ));
         }

@@ -25,6 +25,10 @@ pub enum Error {
     Gpu(String),
     #[error("{0}")]
     Unsupported(String),
+    /// A bug in acg itself (an invariant of ours broken), never the caller's input: Python raises
+    /// RuntimeError for it, C returns `ACG_STATUS_ERR_INTERNAL`.
+    #[error("internal error (a bug in acg, please report it): {0}")]
+    Internal(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -39,6 +43,8 @@ pub enum ErrorClass {
     Io,
     /// The device: no usable GPU, a GPU failure, or something this build cannot run.
     Device,
+    /// A bug in acg ([`Error::Internal`]).
+    Internal,
 }
 
 impl Error {
@@ -46,6 +52,7 @@ impl Error {
         match self {
             Error::Io { .. } => ErrorClass::Io,
             Error::Gpu(_) | Error::Unsupported(_) => ErrorClass::Device,
+            Error::Internal(_) => ErrorClass::Internal,
             Error::Config { .. }
             | Error::Checkpoint { .. }
             | Error::Tensor { .. }

@@ -81,7 +81,7 @@ impl GuidanceKind {
                 "ACG as two full independent passes per step, the reference code's schedule (--scale, --blocks)"
             }
             GuidanceKind::Cfg => {
-                "classifier-free guidance v_u + s·(v_c − v_u), v_u from the input's vl_embeds_uncond (--scale)"
+                "classifier-free guidance v_u + s·(v_c − v_u), v_u from the input's vl_embeds_uncond or prefix_{keys,values,mask}_uncond (--scale)"
             }
             GuidanceKind::Wng => {
                 "white-noise guidance s·v − (s−1)·v_WN, N(0, σ²) added to --blocks' inputs (--scale, --sigma)"

@@ -1,5 +1,5 @@
-//! acg: the flow-matching action heads of vision-language-action models (GR00T today), with Action
-//! Coherence Guidance, on the CPU and, through wgpu, on any GPU.
+//! acg: the flow-matching action heads of vision-language-action models (GR00T-N1 to N1.7, SmolVLA,
+//! π0 and π0.5), with Action Coherence Guidance, on the CPU and, through wgpu, on any GPU.
 //!
 //! ```no_run
 //! use acg::{Guidance, Noise, Observation, Policy, SampleOptions};

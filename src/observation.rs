@@ -292,7 +292,7 @@ impl<'a> Observation<'a> {
             "image_mask" => self.image_mask = Some(mask),
             "vl_attention_mask_uncond" => self.vl_attention_mask_uncond = Some(mask),
             "image_mask_uncond" => self.image_mask_uncond = Some(mask),
-            other => return Err(Error::Observation(format!("internal: unknown mask `{other}`"))),
+            other => return Err(Error::Internal(format!("unknown mask `{other}`"))),
         }
         Ok(self)
     }
@@ -371,7 +371,12 @@ impl<'a> Observation<'a> {
     pub fn from_file(path: &Path) -> Result<Observation<'static>> {
         let bytes = crate::io::read_input(path)?;
         let st = parse(path, &bytes)?;
-        if st.names().contains(&"prefix_keys") {
+        // A file with any prefix_* tensor and no vl_embeds is a prefix observation, even when it
+        // lacks prefix_keys: the error then names what it lacks, not GR00T's vl_embeds.
+        let prefix = |n: &&str| n.starts_with("prefix_");
+        if st.names().contains(&"prefix_keys")
+            || (!st.names().contains(&"vl_embeds") && st.names().iter().any(prefix))
+        {
             return prefix_from_file(path, &st);
         }
         let (vl, vs) = float_tensor(path, &st, "vl_embeds", 3)?;
@@ -554,15 +559,18 @@ pub fn read_noise(path: &Path) -> Result<(Vec<f32>, [usize; 3])> {
 }
 
 /// Reads `prior` f32 [B, T, A] (Self-GAD's previous chunk; bf16 and f16 are accepted too), every
-/// value finite.
+/// value finite; a file without `prior` may give it as `actions` (a previous `acg sample --out`).
 pub fn read_prior(path: &Path) -> Result<(Vec<f32>, [usize; 3])> {
     let bytes = crate::io::read_input(path)?;
     let st = parse(path, &bytes)?;
-    let (data, s) = float_tensor(path, &st, "prior", 3)?;
+    // `actions` is what `acg sample --out` writes: the previous chunk, as Self-GAD wants it.
+    let name =
+        if !st.names().contains(&"prior") && st.names().contains(&"actions") { "actions" } else { "prior" };
+    let (data, s) = float_tensor(path, &st, name, 3)?;
     if let Some(i) = data.iter().position(|x| !x.is_finite()) {
         return Err(Error::tensor(
             path,
-            "prior",
+            name,
             format!("has a non-finite value {} at flat index {i}", data[i]),
         ));
     }
@@ -584,7 +592,7 @@ fn write_tensors(path: &Path, ts: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)>) -> Re
         .map(|(n, dt, shape, data)| {
             safetensors::tensor::TensorView::new(*dt, shape.clone(), data)
                 .map(|v| (n.to_string(), v))
-                .map_err(|e| Error::InvalidArgument(format!("internal: tensor `{n}`: {e}")))
+                .map_err(|e| Error::Internal(format!("tensor `{n}`: {e}")))
         })
         .collect::<Result<_>>()?;
     let bytes = safetensors::serialize(views, None::<HashMap<String, String>>)

@@ -251,9 +251,10 @@ impl TensorFiles {
         }
         let mut out = Vec::with_capacity(names.len());
         for &full in names {
-            let info = self.tensors.get(full).ok_or_else(|| {
-                Error::InvalidArgument(format!("internal: tensor `{full}` was not indexed"))
-            })?;
+            let info = self
+                .tensors
+                .get(full)
+                .ok_or_else(|| Error::Internal(format!("tensor `{full}` was not indexed")))?;
             let path = self.path_of(info);
             let view = parsed[info.file]
                 .tensor(full)
@@ -280,14 +281,11 @@ impl TensorFiles {
         let info = self
             .tensors
             .get(full)
-            .ok_or_else(|| Error::InvalidArgument(format!("internal: tensor `{full}` was not indexed")))?;
+            .ok_or_else(|| Error::Internal(format!("tensor `{full}` was not indexed")))?;
         let path = self.path_of(info);
         let rows = info.shape.first().copied().unwrap_or(0);
         if info.shape.len() != 2 || info.shape[1] != cols {
-            return Err(Error::InvalidArgument(format!(
-                "internal: `{full}` is {:?}, not [rows, {cols}]",
-                info.shape
-            )));
+            return Err(Error::Internal(format!("`{full}` is {:?}, not [rows, {cols}]", info.shape)));
         }
         let st = SafeTensors::deserialize(&self.files[info.file].1)
             .map_err(|e| Error::checkpoint(path, describe_st_error(&e)))?;
@@ -296,7 +294,7 @@ impl TensorFiles {
         let mut out = Vec::with_capacity(ids.len() * cols);
         for &i in ids {
             if i >= rows {
-                return Err(Error::InvalidArgument(format!("internal: row {i} of `{full}` ({rows} rows)")));
+                return Err(Error::Internal(format!("row {i} of `{full}` ({rows} rows)")));
             }
             let data = host_data(view.dtype(), &view.data()[i * width..(i + 1) * width])
                 .map_err(|m| Error::tensor(path, full, m))?;

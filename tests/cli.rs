@@ -1205,3 +1205,95 @@ fn help_lists_the_prior_and_sweep_options() {
         assert!(t.contains(p), "`acg eval --help` lacks {p}:\n{t}");
     }
 }
+
+// ---- issue 17: defects of the hostile-input run (each failed before its fix) ----
+
+/// `acg sample` without arguments names the missing ones (the one-line fold dropped them).
+#[test]
+fn missing_arguments_are_named() {
+    let o = acg_quick(&["sample"]);
+    assert_one_line_error(&o, &["required arguments were not provided", "--model", "--input", "--out"]);
+}
+
+/// `--seed -5` reaches the seed's own validation, like every other number flag.
+#[test]
+fn a_negative_seed_reaches_validation() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out.safetensors");
+    let base = sample_args_owned(&out);
+    let args = with(base.iter().map(String::as_str).collect(), &["--seed", "-5"]);
+    let o = acg_quick(&args);
+    assert_one_line_error(&o, &["--seed", "-5"]);
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("unexpected argument"), "{o:?}");
+}
+
+/// A `--guidance` list naming one method twice is refused (eval and bench).
+#[test]
+fn repeated_methods_are_refused() {
+    assert_one_line_error(&acg_quick(&["eval", "--guidance", "vanilla,vanilla"]), &["twice", "vanilla"]);
+    assert_one_line_error(
+        &acg_quick(&["eval", "--guidance", "selfgad,vanilla+selfgad"]),
+        &["twice", "`selfgad`", "`vanilla+selfgad`"],
+    );
+    assert_one_line_error(&acg_quick(&["bench", "--synthetic", "tiny", "--guidance", "acg,acg"]), &["twice"]);
+}
+
+/// `bench --json`: a parameter the guidance does not use is null (vanilla has no scale).
+#[test]
+fn bench_json_has_no_scale_for_vanilla() {
+    let o = acg(&[
+        "bench",
+        "--synthetic",
+        "tiny",
+        "--steps",
+        "1",
+        "--vl-tokens",
+        "5",
+        "--reps",
+        "1",
+        "--json",
+        "--guidance",
+        "vanilla,acg",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines: Vec<serde_json::Value> =
+        stdout(&o).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 2);
+    assert!(lines[0]["scale"].is_null() && lines[0]["blocks"].is_null(), "{}", lines[0]);
+    assert!(lines[1]["scale"].is_number() && lines[1]["blocks"].is_array(), "{}", lines[1]);
+}
+
+/// The help names every family, and cfg's line names the prefix families' unconditional trio.
+#[test]
+fn help_names_every_family_and_every_uncond_input() {
+    let top = stdout(&acg_quick(&["--help"]));
+    for f in ["GR00T", "SmolVLA", "π0", "π0.5"] {
+        assert!(top.contains(f), "`acg --help` does not name {f}:\n{top}");
+    }
+    let t = stdout(&acg_quick(&["sample", "--help"]));
+    let cfg = t.lines().find(|l| l.trim_start().starts_with("cfg ")).expect("a cfg line");
+    assert!(cfg.contains("vl_embeds_uncond") && cfg.contains("prefix_{keys,values,mask}_uncond"), "{cfg}");
+}
+
+/// `--prior` takes the previous `sample --out` as it is (its tensor is `actions`).
+#[test]
+fn a_previous_output_is_a_prior() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (first, second) = (tmp.path().join("first.safetensors"), tmp.path().join("second.safetensors"));
+    let o = acg(&with(sample_args_owned(&first).iter().map(String::as_str).collect(), &["--steps", "2"]));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let base = sample_args_owned(&second);
+    let args = with(base.iter().map(String::as_str).collect(), &["--steps", "2", "--prior", s(&first)]);
+    let o = acg(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout(&o).contains("Self-GAD prior h = 8"), "{}", stdout(&o));
+}
+
+/// The demo's closing hint is a command that works after `cargo run` (no `acg` on PATH).
+#[test]
+fn the_demo_hint_runs_through_cargo() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = acg_in(Some(tmp.path()), &["demo", "--device", "cpu"], 600);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout(&o).contains("full evaluation: cargo run --release -- eval "), "{}", stdout(&o));
+}

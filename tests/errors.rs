@@ -593,3 +593,39 @@ fn auto_device_reads_the_weights_once() {
         assert_eq!(policy.info().horizon, 16);
     }
 }
+
+// ---- issue 17: defects of the hostile-input run (each failed before its fix) ----
+
+/// A LeRobot `type` the engine does not run is named, with the known ones, instead of "no
+/// `model_type` and no `action_head_cfg`".
+#[test]
+fn an_unknown_policy_type_is_named() {
+    let d = tempfile::tempdir().unwrap();
+    std::fs::write(d.path().join("config.json"), r#"{"type": "smolvla2", "chunk_size": 50}"#).unwrap();
+    let msg = open_err(d.path());
+    assert_has(&msg, &["config.json", "`type` = \"smolvla2\"", "smolvla, pi0, pi05, groot"]);
+    assert!(!msg.contains("model_type"), "{msg}");
+}
+
+/// An unknown key inside config.json's `acg` object (a typo) is an error, not silently ignored.
+#[test]
+fn an_unknown_key_of_the_recommendation_is_an_error() {
+    let d = copy_fixture("f32");
+    let p = d.path().join("config.json");
+    let mut j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    j["acg"] = serde_json::json!({"scale": 3.0, "blocks": [5], "sclae": 2.0});
+    std::fs::write(&p, j.to_string()).unwrap();
+    assert_has(&open_err(d.path()), &["config.json", "unknown key `acg.sclae`", "scale and blocks"]);
+}
+
+/// A prefix observation (SmolVLA, π0, π0.5) without `prefix_keys` names `prefix_keys`, not GR00T's
+/// `vl_embeds`.
+#[test]
+fn a_prefix_observation_without_keys_names_them() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("obs.safetensors");
+    acg::observation::write_f32(&p, "prefix_values", &[1, 1, 2, 1, 2], &[0.0; 4]).unwrap();
+    let msg = Observation::from_file(&p).unwrap_err().to_string();
+    assert_has(&msg, &["obs.safetensors", "`prefix_keys`", "missing", "prefix_values"]);
+    assert!(!msg.contains("vl_embeds"), "{msg}");
+}

@@ -1020,7 +1020,8 @@ fn invalid_op_calls_are_errors_not_panics() {
     let out = g.tensor(4, 12).unwrap();
     g.attention(q, q, q, out, &AttnSpec { kv_heads: 3, ..AttnSpec::new(1, 4, 1, 4, 4, 3) });
     let err = g.read(out, 4).expect_err("kv_heads must divide heads");
-    assert!(matches!(err, acg::Error::Gpu(_)) && err.to_string().contains("kv_heads 3"), "{err}");
+    // A failed op check is our bug (as on the CPU), not the device's: `Error::Internal`.
+    assert!(matches!(err, acg::Error::Internal(_)) && err.to_string().contains("kv_heads 3"), "{err}");
 }
 
 /// A SmolVLA / π0 / π0.5 config of odd test sizes, parsed from JSON as a checkpoint's would be

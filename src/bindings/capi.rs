@@ -34,7 +34,8 @@ pub enum AcgStatus {
     ErrIo = 2,
     /// The device: no usable GPU, a GPU failure, or something this build does not support.
     ErrDevice = 3,
-    /// A bug in the engine (a caught panic). A policy that reported it must be freed.
+    /// A bug in the engine (a broken invariant of acg's own, or a caught panic), never the
+    /// caller's input. A policy that reported it must be freed.
     ErrInternal = 4,
 }
 
@@ -145,6 +146,7 @@ fn status_of(e: &Error) -> AcgStatus {
         ErrorClass::Input => AcgStatus::ErrInput,
         ErrorClass::Io => AcgStatus::ErrIo,
         ErrorClass::Device => AcgStatus::ErrDevice,
+        ErrorClass::Internal => AcgStatus::ErrInternal,
     }
 }
 
@@ -546,4 +548,19 @@ unsafe fn metric(
 #[no_mangle]
 pub extern "C" fn acg_version() -> *const c_char {
     concat!(env!("CARGO_PKG_VERSION"), "\0").as_ptr().cast()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each error class has its own status: a bug of ours is never reported as the caller's input.
+    #[test]
+    fn each_error_class_has_its_status() {
+        let io = Error::io("x", std::io::Error::from(std::io::ErrorKind::NotFound));
+        assert_eq!(status_of(&io), AcgStatus::ErrIo);
+        assert_eq!(status_of(&Error::InvalidArgument("x".into())), AcgStatus::ErrInput);
+        assert_eq!(status_of(&Error::Gpu("x".into())), AcgStatus::ErrDevice);
+        assert_eq!(status_of(&Error::Internal("x".into())), AcgStatus::ErrInternal);
+    }
 }

@@ -40,7 +40,7 @@ fn to_py(e: Error) -> PyErr {
         },
         (ErrorClass::Io, _) => PyOSError::new_err(msg),
         (ErrorClass::Input, _) => PyValueError::new_err(msg),
-        (ErrorClass::Device, _) => PyRuntimeError::new_err(msg),
+        (ErrorClass::Device | ErrorClass::Internal, _) => PyRuntimeError::new_err(msg),
     }
 }
 

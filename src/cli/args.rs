@@ -65,6 +65,7 @@ impl GuidanceArgs {
         let list = self.guidance.as_deref().unwrap_or(default_kinds);
         let kinds: Vec<GuidanceKind> =
             list.split(',').map(|name| name.trim().parse()).collect::<Result<_>>()?;
+        no_repeats(list, &kinds)?;
         self.resolve_all(list, &kinds, info)
     }
 
@@ -109,6 +110,7 @@ impl GuidanceArgs {
     pub(super) fn methods(&self, default_kinds: &str, info: &ModelInfo, beta: f32) -> Result<Vec<Method>> {
         let list = self.guidance.as_deref().unwrap_or(default_kinds);
         let parsed: Vec<(GuidanceKind, bool)> = list.split(',').map(parse_method).collect::<Result<_>>()?;
+        no_repeats(list, &parsed)?;
         let kinds: Vec<GuidanceKind> = parsed.iter().map(|p| p.0).collect();
         let gs = self.resolve_all(list, &kinds, info)?;
         Ok(gs
@@ -119,11 +121,29 @@ impl GuidanceArgs {
     }
 }
 
+/// A `--guidance` list naming one kind or method twice (`vanilla,vanilla`, `selfgad,vanilla+selfgad`)
+/// is an error: each is one row of the table, and a repeat would only be run twice.
+fn no_repeats<T: PartialEq>(list: &str, items: &[T]) -> Result<()> {
+    let names: Vec<&str> = list.split(',').map(str::trim).collect();
+    for (j, item) in items.iter().enumerate() {
+        if let Some(i) = items[..j].iter().position(|x| x == item) {
+            return Err(Error::Guidance(format!(
+                "`--guidance {}` lists the same method twice (`{}` and `{}`)",
+                acg::error::escape(list),
+                acg::error::escape(names[i]),
+                acg::error::escape(names[j])
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Self-GAD's prior for `sample`.
 #[derive(clap::Args)]
 pub(super) struct PriorArgs {
-    /// Self-GAD: safetensors with `prior` [B,T,A], the previous chunk; this chunk's first T − h
-    /// actions are pulled toward its last T − h (combines with any --guidance)
+    /// Self-GAD: safetensors with `prior` [B,T,A], the previous chunk (or `actions`: a previous
+    /// `sample --out`); this chunk's first T − h actions are pulled toward its last T − h (combines
+    /// with any --guidance)
     #[arg(long)]
     pub(super) prior: Option<PathBuf>,
     /// h, actions of the prior executed since it was sampled, 0 ≤ h < T [default: T/2]

@@ -202,11 +202,14 @@ pub(super) fn bench(
     for (g, (t, ratio)) in gs.iter().zip(&timings) {
         let ratio = first_is_vanilla.then_some(*ratio);
         if json {
+            // A parameter the kind does not use is null (vanilla has no scale).
+            let (scale, blocks) =
+                (g.kind.uses_scale().then_some(g.scale), g.kind.uses_blocks().then_some(&g.blocks));
             println!(
                 "{}",
                 serde_json::json!({"guidance": g.kind.name(), "device": policy.device_name(),
                     "precision": policy.precision(), "steps": steps,
-                    "batch": batch, "vl_tokens": vl_tokens, "scale": g.scale, "blocks": g.blocks,
+                    "batch": batch, "vl_tokens": vl_tokens, "scale": scale, "blocks": blocks,
                     "p50_ms": t.p50_ms, "p95_ms": t.p95_ms, "ratio_to_vanilla": ratio,
                     "variant": spec.info.variant})
             );

@@ -48,6 +48,7 @@ pub(super) fn demo(model: Option<&Path>, dev: &DeviceArgs) -> Result<()> {
     acg::eval::write_plot(&plot, &results, opts.task.press_radius, 0)?;
     let shown = std::env::current_dir().map(|d| d.join(&plot)).unwrap_or(plot);
     println!("figure: {}", shown.display());
-    println!("full evaluation: acg eval --episodes 50 --seeds 3 --plot eval.svg");
+    // Through cargo, as the demo itself was started (the binary is not on PATH after `cargo run`).
+    println!("full evaluation: cargo run --release -- eval --episodes 50 --seeds 3 --plot eval.svg");
     Ok(())
 }

@@ -39,7 +39,7 @@ const DEFAULT_MODEL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/demo-mo
 #[command(
     name = "acg",
     version,
-    about = "Flow-matching VLA action heads (GR00T) with Action Coherence Guidance"
+    about = "Flow-matching VLA action heads (GR00T-N1..N1.7, SmolVLA, π0, π0.5) with Action Coherence Guidance"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -64,7 +64,7 @@ enum Cmd {
         #[arg(long, conflicts_with = "seed")]
         noise: Option<PathBuf>,
         /// Seed of the initial noise when no --noise is given [default: 0].
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         seed: Option<u64>,
         /// Euler steps, 1..=10000 (default: the config's num_inference_timesteps).
         #[arg(long, allow_negative_numbers = true)]
@@ -215,6 +215,19 @@ fn ensure_runtime_dir() {
     }
 }
 
+/// The first paragraph of a clap error (up to its usage), on one line: "the following required
+/// arguments were not provided:" keeps the indented names that follow it.
+fn clap_error_line(msg: &str) -> String {
+    let para: Vec<&str> = msg.lines().take_while(|l| !l.trim().is_empty()).map(str::trim).collect();
+    let line = para.join(" ");
+    let line = line.trim_start_matches("error: ");
+    if line.is_empty() {
+        "invalid arguments".into()
+    } else {
+        line.to_string()
+    }
+}
+
 /// One line for stderr: line breaks become spaces, other control characters are escaped.
 fn one_line(msg: &str) -> String {
     escape(&msg.replace("\r\n", " ").replace('\n', " "))
@@ -231,9 +244,7 @@ pub(crate) fn main() -> ExitCode {
             return ExitCode::SUCCESS;
         }
         Err(e) => {
-            let msg = e.to_string();
-            let line = msg.lines().next().unwrap_or("invalid arguments").trim_start_matches("error: ");
-            eprintln!("acg: {} (see acg --help)", one_line(line));
+            eprintln!("acg: {} (see acg --help)", one_line(&clap_error_line(&e.to_string())));
             return ExitCode::from(2);
         }
     };

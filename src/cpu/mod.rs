@@ -164,7 +164,7 @@ impl CpuBackend {
 
     fn failed(&self) -> Result<()> {
         match &self.failure {
-            Some(e) => Err(Error::InvalidArgument(e.clone())),
+            Some(e) => Err(Error::Internal(e.clone())),
             None => Ok(()),
         }
     }
@@ -263,8 +263,8 @@ impl Backend for CpuBackend {
         self.check(t);
         let dst = &mut self.tensors[t.id];
         if data.len() > dst.len() || !data.len().is_multiple_of(t.cols) {
-            return Err(Error::InvalidArgument(format!(
-                "internal: writing {} values into a {}×{} tensor",
+            return Err(Error::Internal(format!(
+                "writing {} values into a {}×{} tensor",
                 data.len(),
                 t.rows,
                 t.cols

@@ -478,6 +478,29 @@ fn invalid_calls_are_errors_at_the_next_read() {
     assert!(be.tensor(1, 1).is_err(), "weight narrower than the row");
 }
 
+/// A failed op check or a bad write is our bug, not the caller's input: `Error::Internal`, which
+/// the bindings raise as RuntimeError / ACG_STATUS_ERR_INTERNAL (it was InvalidArgument, a
+/// ValueError / ERR_INPUT).
+#[test]
+fn invalid_calls_are_internal_errors() {
+    use crate::error::{Error, ErrorClass};
+    let mut be = CpuBackend::new();
+    let q = be.tensor(4, 12).unwrap();
+    let out = be.tensor(4, 12).unwrap();
+    be.attention(q, q, q, out, &AttnSpec { kv_heads: 3, ..AttnSpec::new(1, 4, 1, 4, 4, 3) });
+    let err = be.read(out, 4).expect_err("kv_heads must divide heads");
+    assert!(matches!(err, Error::Internal(_)) && err.class() == ErrorClass::Internal, "{err:?}");
+    assert!(
+        err.to_string().starts_with("internal error (a bug in acg, please report it): attention"),
+        "{err}"
+    );
+    let mut be = CpuBackend::new();
+    let t = be.tensor(2, 3).unwrap();
+    let err = be.write(t, &[0.0; 7]).expect_err("7 values into a 2×3 tensor");
+    assert_eq!(err.class(), ErrorClass::Internal, "{err}");
+    assert!(err.to_string().contains("writing 7 values into a 2×3 tensor"), "{err}");
+}
+
 /// The connector's pixel shuffle is transformers' `SmolVLMConnector.pixel_shuffle` (its two views
 /// and permutes written as index arithmetic on [bsz, h, w, C]).
 #[test]

@@ -254,8 +254,8 @@ fn draw<DB: DrawingBackend>(
 pub fn write_sweep_plot(path: &Path, sweep: &Sweep, results: &[MethodResult], subtitle: &str) -> Result<()> {
     let format = format_of(path)?;
     if results.len() != sweep.points.len() + 1 {
-        return Err(Error::InvalidArgument(format!(
-            "internal: a sweep of {} values needs {} results, found {}",
+        return Err(Error::Internal(format!(
+            "a sweep of {} values needs {} results, found {}",
             sweep.points.len(),
             sweep.points.len() + 1,
             results.len()

@@ -54,7 +54,13 @@ pub struct Device {
     pub info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
     /// First error seen (recorded by ops, the uncaptured-error handler or the device-lost callback).
-    failure: Arc<Mutex<Option<String>>>,
+    failure: Arc<Mutex<Option<Failure>>>,
+}
+
+/// A recorded error: the GPU's, or an op's failed argument check (a bug of ours, not the device's).
+enum Failure {
+    Gpu(String),
+    Internal(String),
 }
 
 /// Runs `f` inside validation, out-of-memory and internal error scopes and returns what they caught.
@@ -141,14 +147,14 @@ impl Device {
         }))
         .map_err(|e| Error::Gpu(format!("{}: cannot open the device: {e}", info.name)))?;
 
-        let failure = Arc::new(Mutex::new(None::<String>));
+        let failure = Arc::new(Mutex::new(None::<Failure>));
         let f = failure.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
-            f.lock().unwrap().get_or_insert_with(|| e.to_string());
+            f.lock().unwrap().get_or_insert_with(|| Failure::Gpu(e.to_string()));
         }));
         let f = failure.clone();
         device.set_device_lost_callback(move |reason, msg| {
-            f.lock().unwrap().get_or_insert_with(|| format!("device lost ({reason:?}): {msg}"));
+            f.lock().unwrap().get_or_insert_with(|| Failure::Gpu(format!("device lost ({reason:?}): {msg}")));
         });
         Ok(Device { device, queue, info, limits, failure })
     }
@@ -156,14 +162,20 @@ impl Device {
     /// The first recorded error, if any.
     pub fn check(&self) -> Result<()> {
         match &*self.failure.lock().unwrap() {
-            Some(e) => Err(Error::Gpu(e.clone())),
+            Some(Failure::Gpu(e)) => Err(Error::Gpu(e.clone())),
+            Some(Failure::Internal(e)) => Err(Error::Internal(e.clone())),
             None => Ok(()),
         }
     }
 
     /// Records an error to be returned by the next fallible call (the first one wins).
     pub fn fail(&self, msg: String) {
-        self.failure.lock().unwrap().get_or_insert(msg);
+        self.failure.lock().unwrap().get_or_insert(Failure::Gpu(msg));
+    }
+
+    /// Records a failed argument check of an op ([`crate::backend::checks`]): a bug in acg.
+    pub fn fail_internal(&self, msg: String) {
+        self.failure.lock().unwrap().get_or_insert(Failure::Internal(msg));
     }
 
     /// Runs `f` in error scopes (see [`scoped`]).

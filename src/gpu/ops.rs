@@ -169,7 +169,7 @@ impl GpuBackend {
         match check {
             Ok(()) => true,
             Err(e) => {
-                self.rec.dev.fail(e);
+                self.rec.dev.fail_internal(e);
                 false
             }
         }
@@ -387,8 +387,8 @@ impl Backend for GpuBackend {
     fn write(&mut self, t: Tensor, data: &[f32]) -> Result<()> {
         self.rec.dev.check()?;
         if data.len() > t.rows * t.cols || !data.len().is_multiple_of(t.cols.max(1)) {
-            return Err(Error::InvalidArgument(format!(
-                "internal: writing {} values into a {}×{} tensor",
+            return Err(Error::Internal(format!(
+                "writing {} values into a {}×{} tensor",
                 data.len(),
                 t.rows,
                 t.cols
@@ -403,10 +403,7 @@ impl Backend for GpuBackend {
     fn read(&mut self, t: Tensor, rows: usize) -> Result<Vec<f32>> {
         self.rec.dev.check()?;
         if rows > t.rows {
-            return Err(Error::InvalidArgument(format!(
-                "internal: reading {rows} rows of a {}×{} tensor",
-                t.rows, t.cols
-            )));
+            return Err(Error::Internal(format!("reading {rows} rows of a {}×{} tensor", t.rows, t.cols)));
         }
         self.rec.read(self.buf(t), (rows * t.cols * 4) as u64)
     }

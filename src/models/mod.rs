@@ -54,14 +54,14 @@ pub(crate) const MAX_STREAMS: usize = 2;
 /// violation is an internal error.
 pub(crate) fn check_streams(streams: &[Stream]) -> Result<()> {
     if streams.is_empty() || streams.len() > MAX_STREAMS {
-        return Err(Error::InvalidArgument(format!(
-            "internal: {} streams in one evaluation (1..={MAX_STREAMS})",
+        return Err(Error::Internal(format!(
+            "{} streams in one evaluation (1..={MAX_STREAMS})",
             streams.len()
         )));
     }
     if let Some(i) = streams.iter().position(|s| *s == Stream::Incoherent) {
         if streams[i..].iter().any(|s| *s != Stream::Incoherent) {
-            return Err(Error::InvalidArgument("internal: incoherent streams must come last".into()));
+            return Err(Error::Internal("incoherent streams must come last".into()));
         }
     }
     Ok(())
@@ -254,6 +254,7 @@ impl ModelConfig {
             Some("pi05") => return Pi0Config::from_json(root, dir, ExpertKind::Pi05).map(ModelConfig::Pi0),
             _ => {}
         }
+        check_policy_type(root).map_err(|msg| Error::Config { path: cfg_path(), msg })?;
         gr00t::config::HeadConfig::from_json(root)
             .map(ModelConfig::Gr00t)
             .map_err(|msg| Error::Config { path: cfg_path(), msg })
@@ -267,6 +268,7 @@ impl ModelConfig {
         if matches!(root.get("type").and_then(|t| t.as_str()), Some("smolvla" | "pi0" | "pi05")) {
             return Self::from_json_in(root, config_path.parent());
         }
+        check_policy_type(root).map_err(|msg| Error::Config { path: config_path.to_path_buf(), msg })?;
         gr00t::config::HeadConfig::from_config_file(root, config_path).map(ModelConfig::Gr00t)
     }
 
@@ -357,9 +359,28 @@ impl ModelWeights {
 
     /// Removes and returns a tensor (the model moves weights into the backend without copying).
     pub fn take(&mut self, name: &str) -> Result<HostTensor> {
-        self.tensors
-            .remove(name)
-            .ok_or_else(|| Error::InvalidArgument(format!("internal: tensor `{name}` was not loaded")))
+        self.tensors.remove(name).ok_or_else(|| Error::Internal(format!("tensor `{name}` was not loaded")))
+    }
+}
+
+/// The LeRobot policy types (`config.json` `type`) this engine runs.
+const POLICY_TYPES: [&str; 4] = ["smolvla", "pi0", "pi05", "groot"];
+
+/// A LeRobot `type` this engine does not run (`smolvla2`, `act`) is named as such, rather than
+/// read as a GR00T config that lacks GR00T's keys. Isaac-GR00T configs (`model_type` or
+/// `action_head_cfg`) are left to the GR00T reader whatever else they hold.
+fn check_policy_type(root: &serde_json::Value) -> std::result::Result<(), String> {
+    let Some(t) = root.get("type") else { return Ok(()) };
+    if root.get("model_type").is_some() || root.get("action_head_cfg").is_some() {
+        return Ok(());
+    }
+    match t.as_str() {
+        Some(s) if POLICY_TYPES.contains(&s) => Ok(()),
+        _ => Err(format!(
+            "`type` = {} is not a policy type this engine runs (expected one of: {})",
+            crate::error::escape(&t.to_string()),
+            POLICY_TYPES.join(", ")
+        )),
     }
 }
 
@@ -394,6 +415,14 @@ impl Recommendation {
                     a.get("blocks").unwrap_or(&serde_json::Value::Null)
                 )
             })?;
+        if let Some(key) =
+            a.as_object().and_then(|o| o.keys().find(|k| !matches!(k.as_str(), "scale" | "blocks")))
+        {
+            return Err(format!(
+                "unknown key `acg.{}` (the `acg` object takes scale and blocks)",
+                crate::error::escape(key)
+            ));
+        }
         Ok(Some(Recommendation { scale: scale as f32, blocks }))
     }
 }

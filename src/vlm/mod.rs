@@ -157,9 +157,7 @@ impl VlmModel {
             PrefixStyle::Pi0 => None,
         };
         if let Some(extra) = w.tensors.keys().next() {
-            return Err(Error::InvalidArgument(format!(
-                "internal: VLM tensor `{extra}` was loaded but not used"
-            )));
+            return Err(Error::Internal(format!("VLM tensor `{extra}` was loaded but not used")));
         }
         let lang_scale = (w.config.text.hidden as f64).sqrt() as f32;
         Ok(VlmModel {

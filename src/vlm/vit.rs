@@ -104,8 +104,8 @@ impl Vit {
         let ids: Vec<usize> = match self.cfg.positions {
             PositionIds::Arange if n == big_n => (0..n * n).collect(),
             PositionIds::Arange => {
-                return Err(Error::InvalidArgument(format!(
-                    "internal: a {side}-pixel image on a {}-pixel SigLIP tower",
+                return Err(Error::Internal(format!(
+                    "a {side}-pixel image on a {}-pixel SigLIP tower",
                     self.cfg.image_size
                 )))
             }

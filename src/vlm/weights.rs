@@ -198,7 +198,7 @@ impl VlmWeights {
     pub fn take(&mut self, name: &str) -> Result<HostTensor> {
         self.tensors
             .remove(name)
-            .ok_or_else(|| Error::InvalidArgument(format!("internal: VLM tensor `{name}` was not loaded")))
+            .ok_or_else(|| Error::Internal(format!("VLM tensor `{name}` was not loaded")))
     }
 }
 

@@ -188,8 +188,8 @@ fn offset(kb: usize, j: usize, p: usize) -> usize {
 fn check_len(what: &str, len: usize, n: usize, k: usize) -> Result<()> {
     match n.checked_mul(k) {
         Some(nk) if nk == len => Ok(()),
-        _ => Err(Error::InvalidArgument(format!(
-            "internal: packing a {n}×{k} bf16 weight from {len} {what} values (want {})",
+        _ => Err(Error::Internal(format!(
+            "packing a {n}×{k} bf16 weight from {len} {what} values (want {})",
             n.saturating_mul(k)
         ))),
     }

@@ -571,10 +571,8 @@ impl Model {
     }
 
     fn pass<'a>(&'a self, plan: &'a EvalPlan<'a>) -> Result<Pass<'a>> {
-        let chunk = self
-            .chunk
-            .as_ref()
-            .ok_or_else(|| Error::InvalidArgument("internal: velocity before begin_chunk".into()))?;
+        let chunk =
+            self.chunk.as_ref().ok_or_else(|| Error::Internal("velocity before begin_chunk".into()))?;
         Ok(Pass {
             a: &self.arch,
             w: &self.w,
@@ -612,9 +610,7 @@ impl Model {
         check_streams(streams)?;
         let pass = self.pass(plan)?;
         if streams.contains(&Stream::Uncond) && pass.ws.sets.len() < 2 {
-            return Err(Error::InvalidArgument(
-                "internal: an unconditional stream without an unconditional prefix".into(),
-            ));
+            return Err(Error::Internal("an unconditional stream without an unconditional prefix".into()));
         }
         pass.velocity(be, step, x, streams, out, slot);
         Ok(())

@@ -622,9 +622,11 @@ pub struct ExpertModel {
 impl ExpertModel {
     pub fn new<B: crate::backend::Backend>(be: &mut B, weights: crate::models::ModelWeights) -> Result<Self> {
         let spec = weights.spec();
-        let arch = weights.config.expert_arch().cloned().ok_or_else(|| {
-            Error::InvalidArgument("internal: expert model built from another family's weights".into())
-        })?;
+        let arch = weights
+            .config
+            .expert_arch()
+            .cloned()
+            .ok_or_else(|| Error::Internal("expert model built from another family's weights".into()))?;
         let model = forward::Model::new(be, arch, weights)?;
         Ok(ExpertModel { spec, model })
     }

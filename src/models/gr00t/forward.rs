@@ -252,9 +252,11 @@ pub fn time_bucket(i: usize, n: usize, buckets: usize) -> usize {
 impl Model {
     /// Uploads the weights (moving them out of `hw`, so peak host memory stays one copy).
     pub fn new<B: Backend>(be: &mut B, mut hw: ModelWeights) -> Result<Self> {
-        let cfg = hw.config.gr00t().cloned().ok_or_else(|| {
-            Error::InvalidArgument("internal: GR00T model built from another family's weights".into())
-        })?;
+        let cfg = hw
+            .config
+            .gr00t()
+            .cloned()
+            .ok_or_else(|| Error::Internal("GR00T model built from another family's weights".into()))?;
         let d = cfg.d();
         let mut blocks = Vec::with_capacity(cfg.dit.num_layers);
         for i in 0..cfg.dit.num_layers {
@@ -570,10 +572,8 @@ impl Model {
     }
 
     fn pass<'a>(&'a self, plan: &'a EvalPlan<'a>) -> Result<Pass<'a>> {
-        let chunk = self
-            .chunk
-            .as_ref()
-            .ok_or_else(|| Error::InvalidArgument("internal: velocity before begin_chunk".into()))?;
+        let chunk =
+            self.chunk.as_ref().ok_or_else(|| Error::Internal("velocity before begin_chunk".into()))?;
         Ok(Pass {
             cfg: &self.config,
             w: &self.w,
@@ -626,7 +626,7 @@ fn write_masks<B: Backend>(
 ) -> Result<()> {
     let Some((non_image_t, image_t)) = set.masks else { return Ok(()) };
     let (Some(real), Some(image)) = (real, image) else {
-        return Err(Error::Observation("internal: masks missing after the observation checks".into()));
+        return Err(Error::Internal("masks missing after the observation checks".into()));
     };
     let s = set.tokens;
     let mut non_img = vec![0f32; batch * s];
