@@ -37,7 +37,8 @@ typedef enum {
    */
   ACG_STATUS_ERR_DEVICE = 3,
   /**
-   * A bug in the engine (a caught panic). A policy that reported it must be freed.
+   * A bug in the engine (a broken invariant of acg's own, or a caught panic), never the
+   * caller's input. A policy that reported it must be freed.
    */
   ACG_STATUS_ERR_INTERNAL = 4,
 } AcgStatus;
