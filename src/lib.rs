@@ -33,6 +33,7 @@ pub mod models;
 pub mod observation;
 pub mod pipeline;
 pub mod sampler;
+pub mod vla;
 pub mod vlm;
 pub(crate) mod weights;
 
