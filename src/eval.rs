@@ -191,6 +191,16 @@ fn task_observation(spec: &ModelSpec, opts: &EvalOptions) -> Result<Observation<
             spec.info.action_dim, opts.task.name
         )));
     }
+    // The task's encoder builds no VL masks, and these heads need them: say that the task cannot
+    // feed the head, rather than blame a mask the user never gave.
+    if spec.config.gr00t().is_some_and(|c| c.uses_masks()) {
+        return Err(Error::Unsupported(format!(
+            "the {} task cannot feed this {} head: its built-in encoder (src/sim/encode.rs) builds no \
+             vl_attention_mask / image_mask, which the head's alternating cross-attention needs \
+             (`acg sample` takes an OBS file that has them)",
+            opts.task.name, spec.info.variant
+        )));
+    }
     Ok(task_encoding(spec).encode(&Env::new(opts.task.clone(), scene_seed(opts.first_seed, 0))))
 }
 

@@ -1297,3 +1297,36 @@ fn the_demo_hint_runs_through_cargo() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(stdout(&o).contains("full evaluation: cargo run --release -- eval "), "{}", stdout(&o));
 }
+
+/// eval and demo on a GR00T-N1.6 head (which needs VL masks the task's encoder does not build) say
+/// that the task cannot feed the head, rather than blame a `vl_attention_mask` the user never gave.
+#[test]
+fn eval_says_the_task_cannot_feed_a_masked_head() {
+    let dir = common::variant_fixtures("n1_6").join("f32");
+    for cmd in ["eval", "demo"] {
+        let o = acg_quick(&[cmd, "--model", s(&dir), "--device", "cpu"]);
+        assert_one_line_error(&o, &["press task cannot feed this", "builds no vl_attention_mask"]);
+        assert!(!String::from_utf8_lossy(&o.stderr).contains("needs `vl_attention_mask`"), "{o:?}");
+    }
+}
+
+/// cfg's unconditional inputs given with another guidance are refused, not silently ignored.
+#[test]
+fn uncond_inputs_need_cfg() {
+    let tmp = tempfile::tempdir().unwrap();
+    let obs = acg::Observation::from_file(&fixtures().join("obs_b1.safetensors")).unwrap();
+    let u = obs.vl_embeds.to_vec();
+    let obs = obs.clone().with_uncond(u, obs.vl_tokens).unwrap();
+    let (input, out) = (tmp.path().join("obs_u.safetensors"), tmp.path().join("out.safetensors"));
+    obs.save(&input).unwrap();
+    let m = model_dir("f32");
+    let base = sample_args(&m, &input, &out);
+    let o = acg_quick(&with(base.clone(), &["--guidance", "acg", "--steps", "2"]));
+    assert_one_line_error(
+        &o,
+        &["obs_u.safetensors", "vl_embeds_uncond", "`acg` does not read", "--guidance cfg"],
+    );
+    assert!(!out.exists());
+    let o = acg(&with(base, &["--guidance", "cfg", "--steps", "2"]));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -355,3 +355,16 @@ fn observation_file_errors_name_the_tensor() {
         &["state", "batch 2 differs from prefix_keys' batch 1"],
     );
 }
+
+/// Issue 17: a bad size in gemma_variants.json is reported against gemma_variants.json, not
+/// config.json (it failed so before).
+#[test]
+fn a_bad_gemma_variant_names_its_file() {
+    let d = with_config("pi0", "gemma_variants.json", |j| {
+        j["variants"]["acg_tiny_expert"]["num_kv_heads"] = 3.into();
+        j["variants"]["acg_tiny_vlm"]["num_kv_heads"] = 3.into();
+    });
+    let msg = open_err(d.path());
+    assert_has(&msg, &["gemma_variants.json", "acg_tiny_", "not a multiple of 3 key/value heads"]);
+    assert!(!msg.contains("config.json"), "{msg}");
+}

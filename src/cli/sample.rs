@@ -72,6 +72,23 @@ pub(super) fn sample(
     }
     check_output("--out", out, &inputs)?;
     let obs = Observation::from_file(input)?;
+    // cfg's unconditional inputs under another guidance would be read by nothing: refuse them rather
+    // than ignore them (the user meant some guidance to use them).
+    if guidance.kind != GuidanceKind::Cfg {
+        let given = match (&obs.vl_uncond, &obs.prefix_uncond) {
+            (Some(_), _) => Some("vl_embeds_uncond"),
+            (_, Some(_)) => Some("prefix_keys_uncond / prefix_values_uncond / prefix_mask_uncond"),
+            _ => None,
+        };
+        if let Some(names) = given {
+            return Err(Error::Guidance(format!(
+                "{} has {names}, cfg's unconditional input, which `{}` does not read: pass --guidance cfg, \
+                 or an observation without them",
+                acg::error::shown(input),
+                guidance.kind
+            )));
+        }
+    }
     let prior = match &pa.prior {
         Some(p) => {
             let (actions, shape) = read_prior(p)?;

@@ -188,7 +188,7 @@ fn variant(name: &str, key: &str, dir: Option<&Path>, cfg_path: &Path) -> Result
                             .map_err(err)?
                             .ok_or_else(|| err(format!("missing key `{scope}{k}`")))
                     };
-                    Some(GemmaVariant {
+                    let g = GemmaVariant {
                         name: name.into(),
                         width: need("width")?,
                         depth: need("depth")?,
@@ -196,7 +196,23 @@ fn variant(name: &str, key: &str, dir: Option<&Path>, cfg_path: &Path) -> Result
                         num_heads: need("num_heads")?,
                         num_kv_heads: need("num_kv_heads")?,
                         head_dim: need("head_dim")?,
-                    })
+                    };
+                    // Its sizes are checked here, so that a bad one names this file, not config.json:
+                    // the expert's own checks on a released arch with this variant's sizes.
+                    let probe = ExpertArch {
+                        layers: g.depth,
+                        self_attention: vec![true; g.depth.min(1025)],
+                        width: g.width,
+                        heads: g.num_heads,
+                        kv_heads: g.num_kv_heads,
+                        head_dim: g.head_dim,
+                        mlp_dim: g.mlp_dim,
+                        ..Pi0Config::base(ExpertKind::Pi0).arch
+                    };
+                    probe
+                        .validate()
+                        .map_err(|m| err(format!("variant `{}`: {m}", crate::error::escape(name))))?;
+                    Some(g)
                 }
             }
         }
