@@ -126,6 +126,14 @@ class Gr00tFamily:
     name = "gr00t"
 
     def __init__(self, n_tasks, gen):
+        if "ACG_LEROBOT_044" not in os.environ:
+            # gr00t_upstream's default is the dev machine's unpacked wheel; prefer an installed
+            # lerobot==0.4.4 (located, not imported)
+            import importlib.util
+
+            spec = importlib.util.find_spec("lerobot")
+            if spec is not None and spec.origin:
+                os.environ["ACG_LEROBOT_044"] = str(Path(spec.origin).resolve().parent.parent)
         import gr00t_upstream as gu
 
         self.gu = gu
@@ -311,8 +319,22 @@ def main():
     print(f"{a.family}: {n_params} trainable parameters", flush=True)
     opt = torch.optim.AdamW(params, lr=a.lr, weight_decay=1e-4, betas=(0.9, 0.95))
     warm = 200
+    budget = a.minutes * 60
+    cpu_budget = a.cpu_minutes * 60
+    t0, c0 = time.time(), time.process_time()
+
+    def progress(s):
+        """How far through the run: the furthest of the step, CPU-time and wall-time budgets, so the
+        cosine learning rate reaches 0 at whichever ends the run."""
+        p = min(s, a.steps) / a.steps
+        if cpu_budget:
+            p = max(p, (time.process_time() - c0) / cpu_budget)
+        if budget:
+            p = max(p, (time.time() - t0) / budget)
+        return min(p, 1.0)
+
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(s, a.steps) / a.steps)))
+        opt, lambda s: min(1.0, (s + 1) / warm) * 0.5 * (1 + math.cos(math.pi * progress(s))))
 
     vsel = val[torch.randperm(len(val), generator=torch.Generator().manual_seed(1))[:512]]
 
@@ -325,11 +347,7 @@ def main():
         return l
 
     fam.train(True)
-    t0 = time.time()
     ema, step = None, 0
-    budget = a.minutes * 60
-    cpu_budget = a.cpu_minutes * 60
-    c0 = time.process_time()
     for step in range(1, a.steps + 1):
         idx = tr[torch.randint(len(tr), (a.batch,), generator=gen)]
         rows = d["task"][idx].clone()
@@ -347,11 +365,9 @@ def main():
                   flush=True)
         if step % 1000 == 0:
             print(f"  val loss {val_loss():.4f}", flush=True)
-        if budget and time.time() - t0 > budget:
-            print(f"wall-time limit reached at step {step}", flush=True)
-            break
-        if cpu_budget and time.process_time() - c0 > cpu_budget:
-            print(f"CPU-time limit reached at step {step}", flush=True)
+        if progress(step) >= 1.0 and step < a.steps:
+            print(f"time limit reached at step {step} (wall {time.time() - t0:.0f} s, "
+                  f"CPU {time.process_time() - c0:.0f} s)", flush=True)
             break
     train_s = time.time() - t0
     cpu_s = time.process_time() - c0

@@ -33,6 +33,8 @@ METHODS = ["vanilla", "acg", "acg-tuned", "incoherent", "ensemble", "cfg", "wng"
            "smooth-feature", "selfgad", "acg+selfgad"]
 TUNE_SCALES = [1.5, 2.0, 3.0, 4.0, 5.0]
 SEED_STRIDE = 10000
+VIDEO_STRIDE = 6  # control steps per GIF frame (75 ms, played in real time)
+VIDEO_SIZE = 200
 
 
 def add_eval_args(p) -> None:
@@ -137,7 +139,7 @@ def run_episode(model, env, task: str, method: Method, reset_seed: int, execute:
             obs, success = envs.step(env, np.clip(chunk[j], -1.0, 1.0))
             path.append(envs.ee_position(obs))
             steps += 1
-            if frames is not None and steps % 2 == 0:
+            if frames is not None and steps % VIDEO_STRIDE == 0:
                 frames.append(env.render())
             if success or steps >= limit:
                 break
@@ -234,7 +236,7 @@ def plot(rows, methods, tasks, seeds, path, title):
 def video(model, task, methods: List[Method], seed: int, execute: int, max_steps, path: str) -> None:
     import imageio
 
-    env = envs.make_env(task, render=True)
+    env = envs.make_env(task, render=True, size=VIDEO_SIZE)
     clips = []
     for m in methods:
         frames: list = []
@@ -247,7 +249,7 @@ def video(model, task, methods: List[Method], seed: int, execute: int, max_steps
         row = [np.flip(c[2][min(i, len(c[2]) - 1)], (0, 1)) for c in clips]  # corner2 renders flipped
         out.append(np.concatenate(row, axis=1))
     tmp = path + ".tmp.gif"
-    imageio.mimsave(tmp, out, duration=2 * envs.CONTROL_DT * 1000, loop=0)  # ms per frame: real time (2 steps a frame)
+    imageio.mimsave(tmp, out, duration=VIDEO_STRIDE * envs.CONTROL_DT * 1000, loop=0)  # ms per frame: real time
     os.replace(tmp, path)
     print("video: " + ", ".join(f"{c[0]} {'success' if c[1] else 'failure'}" for c in clips), file=sys.stderr)
 
