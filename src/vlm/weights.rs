@@ -198,7 +198,7 @@ impl VlmWeights {
     pub fn take(&mut self, name: &str) -> Result<HostTensor> {
         self.tensors
             .remove(name)
-            .ok_or_else(|| Error::InvalidArgument(format!("internal: VLM tensor `{name}` was not loaded")))
+            .ok_or_else(|| Error::Internal(format!("VLM tensor `{name}` was not loaded")))
     }
 }
 
@@ -401,6 +401,16 @@ impl VlmCheckpoint {
     }
 
     /// Reads every tensor but the embedding table (which stays mapped) in its stored dtype.
+    /// Token ids the embedding table holds (the text model's vocabulary), from its header.
+    pub fn vocab_size(&self) -> usize {
+        self.embed.1
+    }
+
+    /// [`super::check_inputs`] against this checkpoint, before any weight is read.
+    pub fn check(&self, x: &super::PrefixInputs) -> Result<()> {
+        super::check_inputs(&self.config, self.vocab_size(), x)
+    }
+
     pub fn load(self) -> Result<VlmWeights> {
         let full: Vec<&str> = self.selected.iter().map(|(_, f)| f.as_str()).collect();
         let read = self.files.read(&full)?;
