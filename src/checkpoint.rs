@@ -33,21 +33,21 @@ pub struct Checkpoint {
 impl Checkpoint {
     /// Opens and fully validates a checkpoint folder; reads headers only.
     pub fn open(dir: &Path) -> Result<Self> {
+        const EXPECTED: &str =
+            "not a checkpoint folder (expected a directory with config.json and model.safetensors)";
         let what = match crate::io::stat(dir) {
             Ok(m) if m.is_dir() => None,
             Ok(m) => Some(crate::io::describe_type(&m.file_type())),
+            // A missing folder is a file error (OSError / ACG_STATUS_ERR_IO, as the README
+            // promises for files), with the same one-line message as a folder of the wrong kind.
             Err(Error::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
-                Some("does not exist")
+                let msg = format!("does not exist: {EXPECTED}");
+                return Err(Error::io(dir, std::io::Error::new(std::io::ErrorKind::NotFound, msg)));
             }
             Err(e) => return Err(e),
         };
         if let Some(what) = what {
-            return Err(Error::checkpoint(
-                dir,
-                format!(
-                    "{what}: not a checkpoint folder (expected a directory with config.json and model.safetensors)"
-                ),
-            ));
+            return Err(Error::checkpoint(dir, format!("{what}: {EXPECTED}")));
         }
         let config_path = dir.join("config.json");
         let root = read_config_json(&config_path)?;

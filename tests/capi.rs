@@ -100,8 +100,14 @@ fn golden_cases_through_the_c_abi() {
 
 #[test]
 fn errors_are_status_codes_with_the_cli_message() {
-    // A folder that is not a checkpoint: bad input.
+    // A folder that does not exist: a file error (the README promises ERR_IO for files).
     let (p, st) = load(std::path::Path::new("/nonexistent-acg-model"));
+    assert!(p.is_null());
+    assert_eq!(st, AcgStatus::ErrIo);
+    assert!(last_error().contains("does not exist: not a checkpoint folder"), "{}", last_error());
+    // A path that is a file, not a folder: bad input.
+    let file = tempfile::NamedTempFile::new().unwrap();
+    let (p, st) = load(file.path());
     assert!(p.is_null());
     assert_eq!(st, AcgStatus::ErrInput);
     assert!(last_error().contains("not a checkpoint folder"), "{}", last_error());

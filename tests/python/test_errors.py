@@ -146,8 +146,17 @@ def test_unreadable_files_are_os_errors(tmp_path):
 
 
 def test_a_missing_folder_names_itself():
-    with pytest.raises(ValueError, match="not a checkpoint folder"):
+    # A missing folder is a file error: FileNotFoundError (an OSError), as the README promises.
+    with pytest.raises(FileNotFoundError, match="does not exist: not a checkpoint folder") as e:
         acg.Policy(FIXTURES / "no-such-model")
+    assert not isinstance(e.value, ValueError)
+
+
+def test_a_file_instead_of_a_folder_is_bad_input(tmp_path):
+    f = tmp_path / "model.safetensors"
+    f.write_bytes(b"")
+    with pytest.raises(ValueError, match="not a checkpoint folder"):
+        acg.Policy(f)
 
 
 # ---------------------------------------------------------------- RuntimeError: the device
