@@ -4,7 +4,7 @@
 //!
 //! ```text
 //! cargo run --release --example bf16_probe [reps] [--warm] [--cold-mb MB] [--floor GBPS]
-//!     [--only amx,avx512,...] [--shapes 1536x1536,6144x1536,...] [--single]
+//!     [--only amx,avx512,...] [--shapes 1536x1536,6144x1536,...] [--m 17,34] [--single]
 //! ```
 //!
 //! Each cell is timed `reps` times (default 20), one call per sample, all implementations
@@ -106,6 +106,10 @@ fn run(args: &[String], single: bool) {
             .collect(),
         None => vec![(1536, 1536), (1536, 3072), (1536, 6144), (6144, 1536)],
     };
+    let ms: Vec<usize> = match list("--m") {
+        Some(s) => s.split(',').map(|m| m.parse().expect("--m takes row counts")).collect(),
+        None => vec![17, 34],
+    };
     for &(k, n) in &shapes {
         let w32: Vec<f32> = (0..n * k).map(|i| ((i % 97) as f32 - 48.0) * 0.001).collect();
         let copies = |bytes: usize| if warm { 1 } else { ((cold_mb * 1e6) as usize).div_ceil(bytes).max(2) };
@@ -126,7 +130,7 @@ fn run(args: &[String], single: bool) {
             "  {:>3} {:<11} {:>15} {:>7} {:>7} {:>8}",
             "m", "kernel", "ms med (best)", "GB/s", "floor", "÷ f32"
         );
-        for &m in &[17usize, 34] {
+        for &m in &ms {
             let x: Vec<f32> = (0..m * k).map(|i| ((i % 13) as f32 - 6.0) * 0.01).collect();
             let mut y = vec![0f32; m * n];
             let mut y32 = vec![0f32; m * n];

@@ -2,7 +2,7 @@
 //! engine's linear-layer shapes: `y[m, n] = x[m, k] · W[n, k]ᵀ`.
 //!
 //! ```text
-//! cargo run --release --example gemm_probe [reps] [--cold] [--m 17,34]
+//! cargo run --release --example gemm_probe [reps] [--cold] [--m 17,34] [--shapes 1536x1536,...]
 //! ```
 //!
 //! `--m` lists the row counts (default 17, 34: GR00T-N1's one and two streams; GR00T-N1.5/N1.6/N1.7
@@ -61,12 +61,29 @@ fn sorted(mut v: Vec<f64>) -> Vec<f64> {
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let cold = args.iter().any(|a| a == "--cold");
-    let reps: usize = args.iter().filter(|a| !a.contains(',')).find_map(|a| a.parse().ok()).unwrap_or(30);
+    let reps: usize = args
+        .iter()
+        .enumerate()
+        .filter(|(i, a)| !a.starts_with("--") && (*i == 0 || !args[i - 1].starts_with("--")))
+        .find_map(|(_, a)| a.parse().ok())
+        .unwrap_or(30);
     let ms: Vec<usize> = match args.iter().position(|a| a == "--m") {
         Some(i) => args[i + 1].split(',').map(|m| m.parse().expect("--m takes row counts")).collect(),
         None => vec![17, 34],
     };
-    let shapes = [(1536usize, 1536usize), (1536, 3072), (1536, 6144), (6144, 1536)];
+    // `--shapes KxN,...` (default: GR00T-N1's DiT linears). The VLA experts' (SmolVLA: 720 wide,
+    // MLP 2048; π0/π0.5's gemma_300m: 1024 wide, MLP 4096, 8 × 256 query heads):
+    // 720x960,720x320,960x720,720x2048,2048x720,1024x2048,1024x256,2048x1024,1024x4096,4096x1024.
+    let shapes: Vec<(usize, usize)> = match args.iter().position(|a| a == "--shapes") {
+        Some(i) => args[i + 1]
+            .split(',')
+            .map(|kn| {
+                let (k, n) = kn.split_once('x').expect("--shapes KxN,...");
+                (k.parse().expect("K"), n.parse().expect("N"))
+            })
+            .collect(),
+        None => vec![(1536, 1536), (1536, 3072), (1536, 6144), (6144, 1536)],
+    };
     println!(
         "threads: {}, {reps} samples per cell, median (best); weights {}",
         rayon::current_num_threads(),

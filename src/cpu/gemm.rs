@@ -142,12 +142,180 @@ pub fn matmul_xwt(
     matmul_xwt_with(isa, skinny_m_max, x, m, k, w, n, y, ldy, accumulate);
 }
 
+/// [`matmul_xwt`] on the calling thread alone: for callers that already run one task per core
+/// (the attention's heads), where a nested split of every small product would only add the pool's
+/// wake-up and join costs.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_xwt_serial(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w: &[f32],
+    n: usize,
+    y: &mut [f32],
+    ldy: usize,
+    accumulate: bool,
+) {
+    let isa = Isa::detect();
+    let skinny_m_max = if isa == Isa::Avx512 { SKINNY_M_MAX_AVX512 } else { SKINNY_M_MAX };
+    matmul_xwt_impl(isa, skinny_m_max, false, x, m, k, w, n, y, ldy, accumulate);
+}
+
+/// `y[i*ldy + j] = Σ_p x[i*ldx + p] · w[p*ldw + j]` for `i < m`, `j < n`: the product with a
+/// weight stored `[k, n]` (rows along the *output*), on the calling thread. The attention's
+/// `P·V`, with `V` read in place (one key per row) instead of transposed for [`matmul_xwt`]: a
+/// transpose of the π0 prefix's V (867 keys × 256) writes one cache line per value.
+///
+/// # Panics
+/// If a slice is too short for the shape.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_xw_serial(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    ldx: usize,
+    w: &[f32],
+    ldw: usize,
+    n: usize,
+    y: &mut [f32],
+    ldy: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        ldx >= k
+            && ldw >= n
+            && ldy >= n
+            && x.len() >= (m - 1) * ldx + k
+            && (k == 0 || w.len() >= (k - 1) * ldw + n)
+            && y.len() >= (m - 1) * ldy + n,
+        "matmul_xw: slices too short for m={m} k={k} n={n} ldx={ldx} ldw={ldw} ldy={ldy}"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if Isa::detect() == Isa::Avx512 {
+        // SAFETY: AVX-512F detected; the assert bounds every access.
+        unsafe { xw_avx512::run(x.as_ptr(), m, k, ldx, w.as_ptr(), ldw, n, y.as_mut_ptr(), ldy) };
+        return;
+    }
+    for i in 0..m {
+        let yr = &mut y[i * ldy..][..n];
+        yr.fill(0.0);
+        for p in 0..k {
+            let xv = x[i * ldx + p];
+            yr.iter_mut().zip(&w[p * ldw..][..n]).for_each(|(a, &b)| *a += xv * b);
+        }
+    }
+}
+
+/// [`matmul_xw_serial`]'s AVX-512 kernel: blocks of 6 rows × 64 columns in 24 zmm accumulators;
+/// per `p`, 4 (masked) loads of a weight row and 6 broadcast `x` values feed 24 FMAs.
+#[cfg(target_arch = "x86_64")]
+mod xw_avx512 {
+    use super::row_blocks;
+    use std::arch::x86_64::*;
+
+    const R: usize = 6;
+    const NV: usize = 4;
+
+    /// # Safety
+    /// AVX-512F; `x` holds rows `< m` of `k` floats at stride `ldx`, `w` rows `< k` of `n` at
+    /// stride `ldw`, `y` rows `< m` of `n` at stride `ldy`.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn run(
+        x: *const f32,
+        m: usize,
+        k: usize,
+        ldx: usize,
+        w: *const f32,
+        ldw: usize,
+        n: usize,
+        y: *mut f32,
+        ldy: usize,
+    ) {
+        let mut j0 = 0;
+        while j0 < n {
+            let cols = (n - j0).min(16 * NV);
+            let masks: [u16; NV] = core::array::from_fn(|c| {
+                let left = cols.saturating_sub(16 * c);
+                if left >= 16 {
+                    0xffff
+                } else {
+                    ((1u32 << left) - 1) as u16
+                }
+            });
+            for (i0, nx) in row_blocks(m, R) {
+                let args = (x.add(i0 * ldx), k, ldx, w.add(j0), ldw, masks, y.add(i0 * ldy + j0), ldy);
+                match nx {
+                    1 => block::<1>(args),
+                    2 => block::<2>(args),
+                    3 => block::<3>(args),
+                    4 => block::<4>(args),
+                    5 => block::<5>(args),
+                    _ => block::<6>(args),
+                }
+            }
+            j0 += cols;
+        }
+    }
+
+    type Args = (*const f32, usize, usize, *const f32, usize, [u16; NV], *mut f32, usize);
+
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn block<const NX: usize>((x, k, ldx, w, ldw, masks, y, ldy): Args) {
+        let mut acc = [[_mm512_setzero_ps(); NV]; NX];
+        for p in 0..k {
+            let wr = w.add(p * ldw);
+            let wv: [__m512; NV] = core::array::from_fn(|c| {
+                if masks[c] == 0 {
+                    _mm512_setzero_ps()
+                } else {
+                    _mm512_maskz_loadu_ps(masks[c], wr.add(16 * c))
+                }
+            });
+            for (r, a) in acc.iter_mut().enumerate() {
+                let xv = _mm512_set1_ps(*x.add(r * ldx + p));
+                for (a, v) in a.iter_mut().zip(wv.iter()) {
+                    *a = _mm512_fmadd_ps(xv, *v, *a);
+                }
+            }
+        }
+        for (r, a) in acc.iter().enumerate() {
+            for (c, v) in a.iter().enumerate() {
+                if masks[c] != 0 {
+                    _mm512_mask_storeu_ps(y.add(r * ldy + 16 * c), masks[c], *v);
+                }
+            }
+        }
+    }
+}
+
 /// [`matmul_xwt`] with the instruction set and the skinny/`gemm` crossover
 /// chosen by the caller (tests force every path through here).
 #[allow(clippy::too_many_arguments)]
 fn matmul_xwt_with(
     isa: Isa,
     skinny_m_max: usize,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w: &[f32],
+    n: usize,
+    y: &mut [f32],
+    ldy: usize,
+    accumulate: bool,
+) {
+    matmul_xwt_impl(isa, skinny_m_max, true, x, m, k, w, n, y, ldy, accumulate);
+}
+
+/// The product on the given path; `allow_parallel == false` keeps it on the calling thread.
+#[allow(clippy::too_many_arguments)]
+fn matmul_xwt_impl(
+    isa: Isa,
+    skinny_m_max: usize,
+    allow_parallel: bool,
     x: &[f32],
     m: usize,
     k: usize,
@@ -184,11 +352,11 @@ fn matmul_xwt_with(
     }
 
     if m > skinny_m_max {
-        gemm_crate(x, m, k, w, n, y, ldy, accumulate);
+        gemm_crate(x, m, k, w, n, y, ldy, accumulate, allow_parallel);
         return;
     }
 
-    let parallel = m * n * k >= PARALLEL_MIN_FMAS && rayon::current_num_threads() > 1;
+    let parallel = allow_parallel && m * n * k >= PARALLEL_MIN_FMAS && rayon::current_num_threads() > 1;
     let y = SyncPtr(y.as_mut_ptr());
     // SAFETY (all three arms): the assert above bounds every access made for
     // a panel `[j0, j1) ⊆ [0, n)` to `x[..m*k]`, `w[..n*k]` and
@@ -776,7 +944,9 @@ fn gemm_crate(
     y: &mut [f32],
     ldy: usize,
     accumulate: bool,
+    allow_parallel: bool,
 ) {
+    let par = if allow_parallel { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
     // SAFETY: the caller asserted that every strided access stays inside
     // the three slices.
     unsafe {
@@ -799,7 +969,7 @@ fn gemm_crate(
             false,
             false,
             false,
-            gemm::Parallelism::Rayon(0),
+            par,
         );
     }
 }
@@ -973,6 +1143,37 @@ mod tests {
                 assert!((y[i * n + j] as f64 - want).abs() < 1e-3, "task {t}: ({i},{j})");
             }
         });
+    }
+
+    #[test]
+    fn matmul_xw_matches_reference() {
+        // [k, n] weights read in place, strided operands, every row-block and column-mask case.
+        for &(m, k, n) in
+            &[(1, 1, 1), (5, 7, 3), (7, 33, 16), (13, 100, 64), (50, 291, 64), (56, 867, 256), (3, 9, 70)]
+        {
+            let (ldx, ldw, ldy) = (k + 3, n + 5, n + 2);
+            let x = fill(m * ldx, (m + k) as u64);
+            let w = fill(k * ldw, (k + n) as u64);
+            let mut y = fill(m * ldy, 9);
+            let y0 = y.clone();
+            matmul_xw_serial(&x, m, k, ldx, &w, ldw, n, &mut y, ldy);
+            for i in 0..m {
+                for j in 0..ldy {
+                    let got = y[i * ldy + j] as f64;
+                    if j >= n {
+                        assert_eq!(got, y0[i * ldy + j] as f64, "m{m} k{k} n{n}: padding ({i},{j}) written");
+                        continue;
+                    }
+                    let want: f64 = (0..k).map(|p| x[i * ldx + p] as f64 * w[p * ldw + j] as f64).sum();
+                    let scale: f64 =
+                        (0..k).map(|p| (x[i * ldx + p] as f64 * w[p * ldw + j] as f64).abs()).sum();
+                    assert!(
+                        (got - want).abs() <= 1e-5 * scale.max(1e-30),
+                        "m{m} k{k} n{n}: ({i},{j}) {got} vs {want}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]

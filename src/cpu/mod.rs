@@ -13,6 +13,7 @@
 pub mod bf16;
 pub mod gemm;
 mod ops;
+mod profile;
 
 use crate::backend::{
     check_linear_sizes, checks, Activation, AttnSpec, Backend, BiasRows, Epilogue, Linear, Norm, NormScale,
@@ -77,6 +78,8 @@ pub struct CpuBackend {
     precision: CpuPrecision,
     /// The bf16 kernel, fixed at construction.
     kernel: bf16::Kernel,
+    /// `ACG_PROFILE=1`'s per-op timings (see [`profile`]), printed when the backend is dropped.
+    profile: profile::Shared,
 }
 
 impl Default for CpuBackend {
@@ -95,6 +98,7 @@ impl CpuBackend {
             failure: None,
             precision: CpuPrecision::F32,
             kernel: bf16::Kernel::Portable,
+            profile: profile::Profile::shared_if_requested(|| "cpu f32".into()),
         }
     }
 
@@ -115,7 +119,11 @@ impl CpuBackend {
                 None => bf16::Kernel::from_env()?.unwrap_or_else(bf16::Kernel::best),
             },
         };
-        Ok(CpuBackend { precision: opts.precision, kernel, ..CpuBackend::new() })
+        let profile = profile::Profile::shared_if_requested(|| match opts.precision {
+            CpuPrecision::F32 => "cpu f32".into(),
+            CpuPrecision::Bf16 => format!("cpu bf16 ({} kernel)", kernel.name()),
+        });
+        Ok(CpuBackend { precision: opts.precision, kernel, profile, ..CpuBackend::new() })
     }
 
     pub fn precision(&self) -> CpuPrecision {
@@ -223,6 +231,7 @@ impl Backend for CpuBackend {
     }
 
     fn tensor(&mut self, rows: usize, cols: usize) -> Result<Tensor> {
+        let _t = profile::timer(&self.profile, "tensor", || format!("{rows} × {cols}"));
         self.failed()?;
         let len = rows
             .checked_mul(cols)
@@ -259,6 +268,7 @@ impl Backend for CpuBackend {
     }
 
     fn write(&mut self, t: Tensor, data: &[f32]) -> Result<()> {
+        let _t = profile::timer(&self.profile, "write", || format!("{} values", data.len()));
         self.failed()?;
         self.check(t);
         let dst = &mut self.tensors[t.id];
@@ -275,12 +285,18 @@ impl Backend for CpuBackend {
     }
 
     fn read(&mut self, t: Tensor, rows: usize) -> Result<Vec<f32>> {
+        let _t = profile::timer(&self.profile, "read", || format!("{rows} × {}", t.cols));
         self.failed()?;
         self.check(t);
         Ok(self.tensors[t.id][..rows * t.cols].to_vec())
     }
 
     fn linear(&mut self, x: Tensor, w: &Linear, groups: &[RowGroup], epi: Epilogue, out: Tensor) {
+        let _t = profile::timer(&self.profile, "linear", || {
+            let rows: usize = groups.iter().map(|g| g.rows).sum();
+            let g = if groups.len() > 1 { format!(" in {} groups", groups.len()) } else { String::new() };
+            format!("{rows} × {} → {}{g}", w.in_dim, w.out_dim)
+        });
         debug_assert_eq!(x.cols, w.in_dim);
         debug_assert_eq!(out.cols, w.out_dim);
         let mut y = self.take(out);
@@ -327,6 +343,7 @@ impl Backend for CpuBackend {
     }
 
     fn norm(&mut self, x: Tensor, rows: usize, n: &Norm, out: Tensor) {
+        let _t = profile::timer(&self.profile, "norm", || format!("{rows} × {}", x.cols));
         if !self.ok(checks::norm(x, rows, n, out)) {
             return;
         }
@@ -355,6 +372,13 @@ impl Backend for CpuBackend {
     }
 
     fn attention(&mut self, q: Tensor, k: Tensor, v: Tensor, out: Tensor, spec: &AttnSpec) {
+        let _t = profile::timer(&self.profile, "attention", || {
+            let keys = spec.kv_len + if spec.own.is_some() { spec.q_len } else { 0 };
+            format!(
+                "{}×{} q, {keys} keys, {}/{} heads × {}",
+                spec.n_seq, spec.q_len, spec.heads, spec.kv_heads, spec.head_dim
+            )
+        });
         if !self.ok(checks::attention(q, k, v, out, spec)) {
             return;
         }
@@ -378,6 +402,7 @@ impl Backend for CpuBackend {
     }
 
     fn rope(&mut self, x: Tensor, row0: usize, rows: usize, heads: usize, table: Tensor) {
+        let _t = profile::timer(&self.profile, "rope", || format!("{rows} × {}", x.cols));
         if !self.ok(checks::rope(x, row0, rows, heads, table)) {
             return;
         }
@@ -387,6 +412,7 @@ impl Backend for CpuBackend {
     }
 
     fn gated_activation(&mut self, x: Tensor, rows: usize, act: Activation, out: Tensor) {
+        let _t = profile::timer(&self.profile, "gated_activation", || format!("{rows} × {}", out.cols));
         if !self.ok(checks::gated_activation(x, rows, out)) {
             return;
         }
@@ -397,6 +423,7 @@ impl Backend for CpuBackend {
     }
 
     fn gated_residual(&mut self, y: Tensor, dst: Tensor, rows: usize, gate: TableRow) {
+        let _t = profile::timer(&self.profile, "gated_residual", || format!("{rows} × {}", dst.cols));
         if !self.ok(checks::gated_residual(y, dst, rows, gate)) {
             return;
         }
@@ -411,6 +438,7 @@ impl Backend for CpuBackend {
     }
 
     fn copy_rows(&mut self, src: Tensor, src_row: usize, dst: Tensor, dst_row: usize, rows: usize) {
+        let _t = profile::timer(&self.profile, "copy_rows", || format!("{rows} × {}", src.cols));
         debug_assert_eq!(src.cols, dst.cols);
         let c = src.cols;
         if src.id == dst.id {
@@ -424,6 +452,9 @@ impl Backend for CpuBackend {
     }
 
     fn add_bias_act(&mut self, x: Tensor, table: Tensor, groups: &[BiasRows], act: Activation) {
+        let _t = profile::timer(&self.profile, "add_bias_act", || {
+            format!("{} × {}", groups.iter().map(|g| g.rows).sum::<usize>(), x.cols)
+        });
         let mut d = self.take(x);
         let tab = &self.tensors[table.id];
         let c = x.cols;
@@ -435,6 +466,7 @@ impl Backend for CpuBackend {
     }
 
     fn add_rows(&mut self, src: Tensor, src_row: usize, dst: Tensor, dst_row: usize, rows: usize) {
+        let _t = profile::timer(&self.profile, "add_rows", || format!("{rows} × {}", src.cols));
         debug_assert_eq!(src.cols, dst.cols);
         let c = src.cols;
         let mut d = self.take(dst);
@@ -444,6 +476,8 @@ impl Backend for CpuBackend {
     }
 
     fn mix_rows(&mut self, x: Tensor, m: Tensor, starts: &[usize], out: Tensor) {
+        let _t =
+            profile::timer(&self.profile, "mix_rows", || format!("{} × {}", starts.len() * m.rows, x.cols));
         debug_assert_eq!(m.rows, m.cols);
         let mut o = self.take(out);
         ops::mix_rows(&self.tensors[x.id], &self.tensors[m.id], m.rows, x.cols, starts, &mut o);
@@ -451,6 +485,7 @@ impl Backend for CpuBackend {
     }
 
     fn activation(&mut self, x: Tensor, rows: usize, act: Activation, out: Tensor) {
+        let _t = profile::timer(&self.profile, "activation", || format!("{rows} × {}", x.cols));
         let mut d = self.take(out);
         if x != out {
             d[..rows * x.cols].copy_from_slice(&self.tensors[x.id][..rows * x.cols]);
@@ -461,6 +496,7 @@ impl Backend for CpuBackend {
     }
 
     fn scale(&mut self, x: Tensor, rows: usize, factor: f32, out: Tensor) {
+        let _t = profile::timer(&self.profile, "scale", || format!("{rows} × {}", x.cols));
         if !self.ok(checks::scale(x, rows, factor, out)) {
             return;
         }
@@ -475,6 +511,8 @@ impl Backend for CpuBackend {
     }
 
     fn pixel_shuffle(&mut self, x: Tensor, images: usize, side: usize, factor: usize, out: Tensor) {
+        let _t =
+            profile::timer(&self.profile, "pixel_shuffle", || format!("{images} × {side}² × {}", x.cols));
         if !self.ok(checks::pixel_shuffle(x, images, side, factor, out)) {
             return;
         }
@@ -484,6 +522,7 @@ impl Backend for CpuBackend {
     }
 
     fn guided_euler(&mut self, a: Tensor, v: Tensor, weights: &[f32], dt: f32) {
+        let _t = profile::timer(&self.profile, "guided_euler", || format!("{} × {}", a.rows, a.cols));
         let mut ad = self.take(a);
         let vd = &self.tensors[v.id];
         let n = a.rows * a.cols;

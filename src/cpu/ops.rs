@@ -231,7 +231,7 @@ pub fn attention(a: &AttnArgs, out: &mut [f32], os: usize, s: &AttnSpec) {
                         sc.iter().zip(&live).filter(|p| *p.1).fold(f32::NEG_INFINITY, |m, p| m.max(*p.0));
                     let mut denom = 0f32;
                     for (v, &on) in sc.iter_mut().zip(&live) {
-                        *v = if on { (*v - max).exp() } else { 0.0 };
+                        *v = if on { fast_exp(*v - max) } else { 0.0 };
                         denom += *v;
                     }
                     let inv = 1.0 / denom;
@@ -274,122 +274,229 @@ pub fn attention(a: &AttnArgs, out: &mut [f32], os: usize, s: &AttnSpec) {
 /// layers; GR00T's (17 rows over ≤ 100 keys) stays below and keeps the direct loop.
 const BLOCKED_ATTN_MIN: usize = 1 << 20;
 
-/// [`attention`] as matrix products: per sequence and K/V head, the cached keys the key mask
-/// admits and the own keys are gathered into contiguous `K [n, hd]` and `Vᵀ [hd, n]`, the
-/// group's query rows (the normal ones; identity rows copy their V) into `Q [m, hd]`; then
-/// `S = Q·Kᵀ·scale`, the own mask and a row-wise softmax over the admitted keys, `O = P·V`.
-/// Masked cached keys are never read; masked own keys get weight 0.
+/// [`attention`] as matrix products: per sequence, the cached keys the key mask admits and the own
+/// keys of every K/V head are gathered into contiguous `K [n, hd]` and `V [n, hd]` (once per
+/// call, shared by all of the head's query rows); then tasks of (K/V head, block of query rows) run
+/// in parallel, each on one core: the block's query heads (the normal rows; identity rows copy
+/// their V) into `Q [m, hd]`, `S = Q·Kᵀ·scale`, the own mask and a row-wise softmax over the
+/// admitted keys ([`softmax_rows`]), `O = P·V`. Masked cached keys are never read; masked own keys
+/// get weight 0.
+///
+/// Why tasks of heads × row blocks rather than one sequence per task with parallel products:
+/// measured with `ACG_PROFILE=1` on SmolVLA (50 rows, 15 query / 5 K/V heads of 64, 241–291 keys;
+/// one sequence in a vanilla chunk), that schedule kept the two cores 62 % busy and spent most of
+/// its 2.3–2.7 ms per call outside the products, in the single-threaded softmax (libm `expf`).
 pub(crate) fn attention_blocked(a: &AttnArgs, out: &mut [f32], os: usize, s: &AttnSpec) {
-    use super::gemm::matmul_xwt;
+    use super::gemm::{matmul_xw_serial, matmul_xwt_serial};
     let (hd, g, q_len, kv_len) = (s.head_dim, s.group(), s.q_len, s.kv_len);
     let scale = 1.0 / (hd as f32).sqrt();
     let own_len = if a.own.is_some() { q_len } else { 0 };
     let rows = s.n_seq * q_len;
     let out = &mut out[s.q_row0 * os..(s.q_row0 + rows) * os];
-    let task = |(j, so): (usize, &mut [f32])| {
+    let own_mask = a.own.and_then(|(_, _, mask)| mask);
+    let threads = rayon::current_num_threads().max(1);
+    for (j, so) in out.chunks_mut(q_len * os).enumerate() {
         let kv0 = (j % s.n_kv_seq.max(1)) * kv_len;
         let seq0 = s.q_row0 + j * q_len;
+        // Identity rows: their own V (of each K/V head) for every query head of the group.
+        for i in (0..q_len).filter(|&i| s.is_identity(j, i)) {
+            let (v, vs) = a.own.map_or(a.v, |(_, ov, _)| ov);
+            for kvh in 0..s.kv_heads {
+                let src = &v[(seq0 + i) * vs + kvh * hd..][..hd];
+                for u in 0..g {
+                    so[i * os + (kvh * g + u) * hd..][..hd].copy_from_slice(src);
+                }
+            }
+        }
         let live: Vec<usize> =
             (0..kv_len).filter(|&t| a.key_mask.is_none_or(|m| m[kv0 + t] != 0.0)).collect();
         let normal: Vec<usize> = (0..q_len).filter(|&i| !s.is_identity(j, i)).collect();
         let nk = live.len() + own_len;
-        let m = normal.len() * g;
-        with_scratch(2 * m * hd + 2 * nk * hd + m * nk, |buf| {
-            let (qb, rest) = buf.split_at_mut(m * hd);
-            let (kb, rest) = rest.split_at_mut(nk * hd);
-            let (vt, rest) = rest.split_at_mut(hd * nk);
-            let (sc, ob) = rest.split_at_mut(m * nk);
-            for kvh in 0..s.kv_heads {
+        if normal.is_empty() {
+            continue;
+        }
+        if nk == 0 {
+            // No key at all: zeros, as for rows whose keys are all masked.
+            for &i in &normal {
+                so[i * os..][..s.kv_heads * g * hd].fill(0.0);
+            }
+            continue;
+        }
+        with_scratch(2 * s.kv_heads * nk * hd, |kv| {
+            let (k_all, v_all) = kv.split_at_mut(s.kv_heads * nk * hd);
+            let gather = |(kvh, (kb, vb)): (usize, (&mut [f32], &mut [f32]))| {
                 let c0 = kvh * hd;
-                // Identity rows: their own V (of this K/V head) for every query head of the group.
-                for i in (0..q_len).filter(|&i| s.is_identity(j, i)) {
-                    let (v, vs) = a.own.map_or(a.v, |(_, ov, _)| ov);
-                    let src = &v[(seq0 + i) * vs + c0..][..hd];
-                    for u in 0..g {
-                        so[i * os + (kvh * g + u) * hd..][..hd].copy_from_slice(src);
-                    }
-                }
-                if m == 0 {
-                    continue;
-                }
-                if nk == 0 {
-                    // No key at all: zeros, as for rows whose keys are all masked.
-                    for &i in &normal {
-                        so[i * os + kvh * g * hd..][..g * hd].fill(0.0);
-                    }
-                    continue;
-                }
-                let (own_k, own_v) = match a.own {
-                    Some((ok, ov, _)) => (Some(ok), Some(ov)),
-                    None => (None, None),
-                };
                 for (r, &t) in live.iter().enumerate() {
                     kb[r * hd..][..hd].copy_from_slice(&a.k.0[(kv0 + t) * a.k.1 + c0..][..hd]);
-                    let vr = &a.v.0[(kv0 + t) * a.v.1 + c0..][..hd];
-                    for (e, &x) in vr.iter().enumerate() {
-                        vt[e * nk + r] = x;
-                    }
+                    vb[r * hd..][..hd].copy_from_slice(&a.v.0[(kv0 + t) * a.v.1 + c0..][..hd]);
                 }
-                if let (Some(ok), Some(ov)) = (own_k, own_v) {
+                if let Some((ok, ov, _)) = a.own {
                     for t in 0..q_len {
                         let r = live.len() + t;
                         kb[r * hd..][..hd].copy_from_slice(&ok.0[(seq0 + t) * ok.1 + c0..][..hd]);
-                        let vr = &ov.0[(seq0 + t) * ov.1 + c0..][..hd];
-                        for (e, &x) in vr.iter().enumerate() {
-                            vt[e * nk + r] = x;
-                        }
+                        vb[r * hd..][..hd].copy_from_slice(&ov.0[(seq0 + t) * ov.1 + c0..][..hd]);
                     }
                 }
-                for (ii, &i) in normal.iter().enumerate() {
-                    for u in 0..g {
-                        let src = &a.q.0[(seq0 + i) * a.q.1 + (kvh * g + u) * hd..][..hd];
-                        qb[(ii * g + u) * hd..][..hd].copy_from_slice(src);
+            };
+            k_all.par_chunks_mut(nk * hd).zip(v_all.par_chunks_mut(nk * hd)).enumerate().for_each(gather);
+            let (k_all, v_all) = (&*k_all, &*v_all);
+            // Row blocks: about 4 tasks per thread in all, at least 4 rows (× g query heads) each.
+            let parts = (4 * threads).div_ceil(s.kv_heads).clamp(1, normal.len().div_ceil(4));
+            let per = normal.len().div_ceil(parts);
+            let parts = normal.len().div_ceil(per);
+            let dst = SyncPtr(so.as_mut_ptr());
+            (0..s.kv_heads * parts).into_par_iter().with_max_len(1).for_each(|task| {
+                let (kvh, part) = (task / parts, task % parts);
+                let rows_here = &normal[part * per..((part + 1) * per).min(normal.len())];
+                let m = rows_here.len() * g;
+                let kb = &k_all[kvh * nk * hd..][..nk * hd];
+                let vb = &v_all[kvh * nk * hd..][..nk * hd];
+                with_task_scratch(2 * m * hd + m * nk, |buf| {
+                    let (qb, rest) = buf.split_at_mut(m * hd);
+                    let (sc, ob) = rest.split_at_mut(m * nk);
+                    for (ii, &i) in rows_here.iter().enumerate() {
+                        let src = &a.q.0[(seq0 + i) * a.q.1 + kvh * g * hd..][..g * hd];
+                        qb[ii * g * hd..][..g * hd].copy_from_slice(src);
                     }
-                }
-                matmul_xwt(qb, m, hd, kb, nk, sc, nk, false);
-                let own_mask = a.own.and_then(|(_, _, mask)| mask);
-                for (r, row) in sc.chunks_mut(nk).enumerate() {
-                    let i = normal[r / g];
-                    let admitted = |t: usize| {
-                        t < live.len() || own_mask.is_none_or(|mk| mk[i * q_len + t - live.len()] != 0.0)
-                    };
-                    let mut max = f32::NEG_INFINITY;
-                    for (t, v) in row.iter_mut().enumerate() {
-                        *v *= scale;
-                        if admitted(t) {
-                            max = max.max(*v);
-                        }
+                    matmul_xwt_serial(qb, m, hd, kb, nk, sc, nk, false);
+                    for (r, row) in sc.chunks_mut(nk).enumerate() {
+                        let i = rows_here[r / g];
+                        let own = own_mask.map(|mk| &mk[i * q_len..][..own_len]);
+                        softmax_row(row, scale, live.len(), own);
                     }
-                    if max == f32::NEG_INFINITY {
-                        // No admitted key: zeros, not a 0/0.
-                        row.fill(0.0);
-                        continue;
+                    matmul_xw_serial(sc, m, nk, nk, vb, hd, hd, ob, hd);
+                    for (ii, &i) in rows_here.iter().enumerate() {
+                        // SAFETY: `dst` is `so`, which outlives the tasks; this task writes row i's
+                        // columns of K/V head kvh, which no other task writes (tasks are disjoint in
+                        // (kvh, row)), and nothing reads `so` until the tasks have joined.
+                        let o = unsafe {
+                            core::slice::from_raw_parts_mut(dst.get().add(i * os + kvh * g * hd), g * hd)
+                        };
+                        o.copy_from_slice(&ob[ii * g * hd..][..g * hd]);
                     }
-                    let mut denom = 0f32;
-                    for (t, v) in row.iter_mut().enumerate() {
-                        *v = if admitted(t) { (*v - max).exp() } else { 0.0 };
-                        denom += *v;
-                    }
-                    let inv = 1.0 / denom;
-                    row.iter_mut().for_each(|v| *v *= inv);
-                }
-                matmul_xwt(sc, m, nk, vt, hd, ob, hd, false);
-                for (ii, &i) in normal.iter().enumerate() {
-                    for u in 0..g {
-                        so[i * os + (kvh * g + u) * hd..][..hd]
-                            .copy_from_slice(&ob[(ii * g + u) * hd..][..hd]);
-                    }
-                }
-            }
+                });
+            });
         });
-    };
-    out.par_chunks_mut(q_len * os).enumerate().for_each(task);
+    }
+}
+
+/// `*mut f32` shared by tasks that write disjoint parts of one buffer.
+#[derive(Clone, Copy)]
+struct SyncPtr(*mut f32);
+// SAFETY: only used for disjoint writes, joined before the buffer is read (see the users).
+unsafe impl Send for SyncPtr {}
+unsafe impl Sync for SyncPtr {}
+impl SyncPtr {
+    /// A method so that closures capture the whole `Sync` wrapper, not the raw field.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// One row of scores `row` (the first `n_cached` are admitted cached keys, the rest own keys,
+/// admitted where `own_mask` is nonzero or absent) into softmax weights: `v·scale`, minus the
+/// admitted maximum, [`fast_exp`], normalised; keys not admitted get exactly 0, and a row without
+/// any admitted key becomes zeros (not 0/0). The cached part (most of the keys) runs in
+/// branch-free 8-lane loops that vectorise; only the own part looks at the mask.
+#[inline]
+fn softmax_row(row: &mut [f32], scale: f32, n_cached: usize, own_mask: Option<&[f32]>) {
+    let (cached, own) = row.split_at_mut(n_cached.min(row.len()));
+    let admitted = |t: usize| own_mask.is_none_or(|mk| mk[t] != 0.0);
+    let mut mx = [f32::NEG_INFINITY; 8];
+    let mut chunks = cached.chunks_exact_mut(8);
+    for c in &mut chunks {
+        for (m, v) in mx.iter_mut().zip(c.iter_mut()) {
+            *v *= scale;
+            *m = m.max(*v);
+        }
+    }
+    let mut max = mx.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    for v in chunks.into_remainder() {
+        *v *= scale;
+        max = max.max(*v);
+    }
+    for (t, v) in own.iter_mut().enumerate() {
+        *v *= scale;
+        if admitted(t) {
+            max = max.max(*v);
+        }
+    }
+    if max == f32::NEG_INFINITY {
+        // No admitted key: zeros, not a 0/0.
+        row.fill(0.0);
+        return;
+    }
+    let mut sum = [0f32; 8];
+    let mut chunks = cached.chunks_exact_mut(8);
+    for c in &mut chunks {
+        for (s, v) in sum.iter_mut().zip(c.iter_mut()) {
+            *v = fast_exp(*v - max);
+            *s += *v;
+        }
+    }
+    let mut denom = sum.iter().sum::<f32>();
+    for v in chunks.into_remainder() {
+        *v = fast_exp(*v - max);
+        denom += *v;
+    }
+    for (t, v) in own.iter_mut().enumerate() {
+        *v = if admitted(t) { fast_exp(*v - max) } else { 0.0 };
+        denom += *v;
+    }
+    let inv = 1.0 / denom;
+    row.iter_mut().for_each(|v| *v *= inv);
+}
+
+/// `e^x` for the softmax, branch-free so that it vectorises (libm's `expf` is a call per value,
+/// and the experts' attention takes ~10⁵ of them per layer): `2^n · e^r` with `n = round(x·log₂e)`,
+/// `r = x − n·ln 2` in two parts (Cody–Waite), `e^r` by Cephes' `expf` polynomial; within 2 ulp of
+/// `exp` for `x ∈ [−87, 88]` (tested), clamped there: below, the result is ~1e-38 instead of a
+/// subnormal or 0, which no softmax sum (≥ 1) can tell apart.
+#[inline(always)]
+pub fn fast_exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    // ln 2 = LN2_HI + LN2_LO, LN2_HI with few mantissa bits so that n·LN2_HI is exact.
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5·2^23: adding it rounds to an integer (ties to even) in the low mantissa bits.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.987_569_1e-4;
+    let p = p * r + 1.398_2e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 5.000_000_1e-1;
+    let er = p * (r * r) + r + 1.0;
+    er * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }
 
 thread_local! {
     /// [`attention_blocked`]'s gather and score buffers, kept between calls: a per-call allocation
     /// of a few MB costs fresh zeroed pages (page faults) every layer.
     static ATTN_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+thread_local! {
+    /// The per-task buffers of [`attention_blocked`] (query block, scores, output block): a
+    /// second cell, because the thread that holds [`ATTN_SCRATCH`] for the gathered K/V also runs
+    /// tasks.
+    static ATTN_TASK_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// [`with_scratch`] on [`ATTN_TASK_SCRATCH`].
+fn with_task_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    ATTN_TASK_SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                buf.resize(len, 0.0);
+            }
+            f(&mut buf[..len])
+        }
+        Err(_) => f(&mut vec![0f32; len]),
+    })
 }
 
 /// Runs `f` on `len` scratch floats (contents unspecified: every use writes before it reads).
@@ -498,7 +605,28 @@ pub fn pixel_shuffle(x: &[f32], c: usize, images: usize, side: usize, f: usize, 
 
 #[cfg(test)]
 mod tests {
-    use super::fast_tanh;
+    use super::{fast_exp, fast_tanh};
+
+    #[test]
+    fn fast_exp_is_exp() {
+        // Relative error against f64's exp over the whole range the softmax feeds it (x ≤ 0) and
+        // the positive side up to the clamp.
+        let mut worst = 0f64;
+        for i in -870_000..=880_000 {
+            let x = i as f32 * 1e-4;
+            let want = (x as f64).exp();
+            let err = ((fast_exp(x) as f64 - want) / want).abs();
+            worst = worst.max(err);
+        }
+        // 2 ulp of f32 (2 · 2^-24 relative, 1.2e-7).
+        assert!(worst < 2.4e-7, "max rel error {worst:e}");
+        assert_eq!(fast_exp(0.0), 1.0);
+        // Far below the clamp: tiny, finite, non-negative (a softmax weight of ~0).
+        for x in [-100.0f32, -1e4, f32::NEG_INFINITY] {
+            let v = fast_exp(x);
+            assert!((0.0..1e-37).contains(&v), "fast_exp({x}) = {v}");
+        }
+    }
 
     #[test]
     fn fast_tanh_is_tanh() {
