@@ -268,11 +268,14 @@ pub fn attention(a: &AttnArgs, out: &mut [f32], os: usize, s: &AttnSpec) {
 }
 
 /// From this many multiply-adds per (sequence, K/V head) on, [`attention`] runs as two matrix
-/// products per head through the skinny GEMM kernel (scores = Q·Kᵀ, out = P·V) instead of one dot
+/// products per head through the skinny GEMM kernels (scores = Q·Kᵀ, out = P·V) instead of one dot
 /// product per (row, key). The VLA experts' attention (50 action rows × up to 8 query heads per
 /// K/V head over ~300–1000 keys of 64–256 dims) is then as fast per multiply-add as their linear
-/// layers; GR00T's (17 rows over ≤ 100 keys) stays below and keeps the direct loop.
-const BLOCKED_ATTN_MIN: usize = 1 << 20;
+/// layers. GR00T-N1's (17 rows, 32 heads of 48, over 100 VL tokens or the 17 own tokens: 82 K and
+/// 14 K per head) went there too when `ACG_PROFILE=1` showed the direct loop at 1.0–1.5 ms per
+/// cross-attention call, 7–13 % of an N1-2B chunk (≈ 5 GMAC/s); the direct loop is left for the
+/// smallest heads, where one task per sequence beats the per-head tasks' fork and join.
+const BLOCKED_ATTN_MIN: usize = 1 << 13;
 
 /// [`attention`] as matrix products: per sequence, the cached keys the key mask admits and the own
 /// keys of every K/V head are gathered into contiguous `K [n, hd]` and `V [n, hd]` (once per
@@ -468,7 +471,7 @@ pub fn fast_exp(x: f32) -> f32 {
     let p = p * r + 8.333_452e-3;
     let p = p * r + 4.166_579_6e-2;
     let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 5.000_000_1e-1;
+    let p = p * r + 0.5;
     let er = p * (r * r) + r + 1.0;
     er * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }

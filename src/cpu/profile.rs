@@ -147,7 +147,7 @@ impl Profile {
             );
         };
         let mut rows: Vec<_> = self.entries.iter().collect();
-        rows.sort_by(|a, b| b.1.wall_ns.cmp(&a.1.wall_ns));
+        rows.sort_by_key(|e| std::cmp::Reverse(e.1.wall_ns));
         // The biggest rows: past these the shapes are a long tail of small ops (the per-op lines
         // below still count them).
         for ((op, shape), e) in rows.iter().take(MAX_ROWS) {
@@ -164,7 +164,7 @@ impl Profile {
             t.cpu_ns += e.cpu_ns;
         }
         let mut ops: Vec<_> = per_op.into_iter().collect();
-        ops.sort_by(|a, b| b.1.wall_ns.cmp(&a.1.wall_ns));
+        ops.sort_by_key(|e| std::cmp::Reverse(e.1.wall_ns));
         let _ = writeln!(s, "  -- per op --");
         for (op, e) in &ops {
             line(&mut s, op, "(all shapes)", e);
