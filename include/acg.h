@@ -1,5 +1,5 @@
 /* acg: the C API of the acg inference engine (flow-matching action heads of VLA policies with
- * Action Coherence Guidance). Generated from src/capi.rs by cbindgen; do not edit by hand.
+ * Action Coherence Guidance). Generated from src/bindings/capi.rs by cbindgen; do not edit by hand.
  *
  * Build:  cargo build --release   ->  target/release/libacg.so, target/release/libacg.a
  * Use:    cc app.c -Iinclude -Ltarget/release -lacg -lm
@@ -37,7 +37,8 @@ typedef enum {
    */
   ACG_STATUS_ERR_DEVICE = 3,
   /**
-   * A bug in the engine (a caught panic). A policy that reported it must be freed.
+   * A bug in the engine (a broken invariant of acg's own, or a caught panic), never the
+   * caller's input. A policy that reported it must be freed.
    */
   ACG_STATUS_ERR_INTERNAL = 4,
 } AcgStatus;

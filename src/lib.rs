@@ -1,5 +1,5 @@
-//! acg: the flow-matching action heads of vision-language-action models (GR00T today), with Action
-//! Coherence Guidance, on the CPU and, through wgpu, on any GPU.
+//! acg: the flow-matching action heads of vision-language-action models (GR00T-N1 to N1.7, SmolVLA,
+//! π0 and π0.5), with Action Coherence Guidance, on the CPU and, through wgpu, on any GPU.
 //!
 //! ```no_run
 //! use acg::{Guidance, Noise, Observation, Policy, SampleOptions};
@@ -18,7 +18,7 @@
 //! binary. A controller embedding the library builds with `default-features = false`.
 
 pub mod backend;
-pub mod capi;
+pub mod bindings;
 pub mod checkpoint;
 pub mod cpu;
 pub mod device;
@@ -32,9 +32,8 @@ pub mod metrics;
 pub mod models;
 pub mod observation;
 pub mod pipeline;
-#[cfg(feature = "python")]
-mod python;
 pub mod sampler;
+pub mod vla;
 pub mod vlm;
 pub(crate) mod weights;
 
@@ -47,6 +46,7 @@ pub mod sim;
 #[cfg(feature = "app")]
 pub mod synthetic;
 
+pub use bindings::capi;
 pub use error::{Error, ErrorClass, Result};
 pub use guidance::{Guidance, GuidanceKind, GuidanceParams};
 pub use models::{HeadConfig, ModelInfo, ModelSpec, ModelWeights};
