@@ -158,7 +158,8 @@ def test_engine_samples_the_helper_obs_to_the_golden_actions(family, guidance, t
     _, policy = lv.load_policy(FIX / family / "f32")
     batch, uncond = _batches(family)
     obs = tmp_path / "obs.safetensors"
-    po.write_prefix_obs(policy, batch, obs, uncond_batch=uncond)
+    # cfg reads the unconditional prefix; `acg sample` refuses one that another guidance would ignore.
+    po.write_prefix_obs(policy, batch, obs, uncond_batch=uncond if guidance == "cfg" else None)
     name = "vanilla_b2" if guidance == "vanilla" else "cfg_b2_s3"
     case, want = _case(family, name)
     noise = tmp_path / "noise.safetensors"
